@@ -1,0 +1,227 @@
+"""Build Highway-Text / Urban-Text: teacher annotations of prepared windows, as JSONL.
+
+    python -m cotdrive_jax.text.build_dataset --windows DIR --teacher analytic --out DIR \
+        [--no-cot] [--limit N] [--option KEY=VALUE ...] [--features] [--encoder FOLDER]
+
+Writes OUT/{train,val,test}.jsonl, one record per window, in window order:
+  id          stable window id "r<recording>-a<agent>-f<frame>"
+  index       the window's row in its split of --windows (features align with it)
+  split, recording, agent_id, frame, t0
+  label       the ground-truth maneuver names (for agreement checks; not in any prompt)
+  prompt      the student's single-turn prompt (scene facts + the annotation request)
+  steps       per-step teacher answers (CoT), or {} (no-CoT)
+  annotation  the final annotation (fixed sections, parsed by text.dialogue)
+  teacher, teacher_version, cot
+and OUT/meta.json. The splits are the window splits (70/10/20 by vehicle, data/splits.py).
+
+Resumable: records are appended to OUT/{split}.jsonl.partial with an fsync per batch; a
+rerun with the same arguments skips the windows already annotated (a torn last line from
+a kill is dropped), and a split is renamed into place only once complete. Different
+arguments against an existing OUT stop with an error unless --force starts over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cotdrive_jax.data import store
+from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
+from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, write_json
+from cotdrive_jax.text import dialogue
+from cotdrive_jax.text.facts import facts_from_split
+from cotdrive_jax.text.jsonl import JsonlAppender, read_jsonl, repair_tail, write_jsonl
+
+log = logging.getLogger(__name__)
+
+DATASET_NAMES = {"highway": "Highway-Text", "urban": "Urban-Text"}
+BUILD_FILE = "build.json"  # the arguments a partial build was started with
+
+
+def dataset_name(task_name: str) -> str:
+    return DATASET_NAMES.get(task_name, f"{task_name.capitalize()}-Text")
+
+
+def windows_fingerprint(windows: Path) -> str:
+    """Hash of the windows' meta.json: it records inputs, options, seed and counts."""
+    return hashlib.sha256((windows / "meta.json").read_bytes()).hexdigest()[:16]
+
+
+def select_indices(n: int, limit: int | None) -> np.ndarray:
+    """All rows, or `limit` rows spread evenly over the split (so over its recordings)."""
+    if limit is None or limit >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max(limit, 1)).round().astype(np.int64))
+
+
+def window_id(arrays: dict[str, np.ndarray], i: int) -> str:
+    return f"r{int(arrays['recording'][i])}-a{int(arrays['agent_id'][i])}-f{int(arrays['frame'][i])}"
+
+
+def make_record(*, arrays: dict[str, np.ndarray], index: int, split: str, facts,
+                result: dialogue.DialogueResult) -> dict:
+    return {
+        "id": window_id(arrays, index), "index": int(index), "split": split,
+        "recording": int(arrays["recording"][index]),
+        "agent_id": int(arrays["agent_id"][index]),
+        "frame": int(arrays["frame"][index]), "t0": float(arrays["t0"][index]),
+        "label": {"lateral": LATERAL[int(arrays["lat"][index])],
+                  "longitudinal": LONGITUDINAL[int(arrays["lon"][index])]},
+        "prompt": dialogue.student_prompt(facts),
+        "steps": dict(result.answers) if result.cot else {},
+        "annotation": result.annotation,
+        "teacher": result.teacher, "teacher_version": result.version, "cot": result.cot,
+    }
+
+
+def _prepare_out(out: Path, request: dict, force: bool) -> None:
+    """Create OUT, or check that its partial build was started with the same request."""
+    check_replaceable(out)
+    build = out / BUILD_FILE
+    if build.exists():
+        previous = json.loads(build.read_text())
+        if previous == request:
+            return
+        if not force:
+            changed = sorted(k for k in set(previous) | set(request)
+                             if previous.get(k) != request.get(k))
+            raise SystemExit(f"{out} holds a build with other arguments ({', '.join(changed)} "
+                             f"differ); pass --force to start over or choose another --out")
+    if out.exists() and any(p.name != OUTPUT_MARKER for p in out.iterdir()):
+        if not force and not build.exists():
+            raise SystemExit(f"{out} is an output of another kind; pass --force to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
+    write_json(build, request)
+
+
+def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bool,
+                 limit: int | None, batch: int, progress: bool) -> int:
+    final = out / f"{split}.jsonl"
+    if final.exists():
+        return len(read_jsonl(final))
+    partial = out / f"{split}.jsonl.partial"
+    done = {r["index"] for r in repair_tail(partial)}
+    arrays = store.load_split(windows, split)
+    wanted = select_indices(len(arrays["lat"]), limit)
+    todo = np.array([i for i in wanted if int(i) not in done], dtype=np.int64)
+    bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="scene",
+               desc=f"{dataset_name(task.name)} {split}", disable=not progress)
+    with JsonlAppender(partial) as sink:
+        for start in range(0, len(todo), batch):
+            chunk = todo[start:start + batch]
+            facts = facts_from_split(arrays, task, chunk)
+            records = []
+            for k, result in teacher.annotate_many(facts, cot=cot):
+                records.append(make_record(arrays=arrays, index=int(chunk[k]), split=split,
+                                           facts=facts[k], result=result))
+            sink.write(records)
+            bar.update(len(records))
+    bar.close()
+    records = sorted(repair_tail(partial), key=lambda r: r["index"])
+    if len(records) != len(wanted):
+        raise RuntimeError(f"{partial}: {len(records)} records for {len(wanted)} windows")
+    write_jsonl(final, records)
+    partial.unlink()
+    return len(records)
+
+
+def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: str = "analytic",
+                       teacher_options: dict | None = None, cot: bool = True,
+                       limit: int | None = None, splits: Sequence[str] = SPLITS,
+                       batch: int = 256, force: bool = False, progress: bool = True) -> dict:
+    """Annotate every (or `limit` per split) window of `windows`; returns meta.json."""
+    from cotdrive_jax.text.teachers import get_teacher
+
+    windows, out = Path(windows), Path(out)
+    wmeta = store.load_meta(windows)
+    task = store.task_from_meta(wmeta)
+    teacher = get_teacher(teacher_name, **(teacher_options or {}))
+    request = {"windows": str(windows.resolve()), "windows_fingerprint":
+               windows_fingerprint(windows), "teacher": teacher.name,
+               "teacher_version": teacher.version, "cot": cot, "limit": limit,
+               "splits": list(splits)}
+    meta_path = out / "meta.json"
+    if meta_path.exists() and json.loads(meta_path.read_text()).get("request") == request:
+        return json.loads(meta_path.read_text())
+    _prepare_out(out, request, force)
+    t0 = time.perf_counter()
+    counts = {s: _build_split(windows=windows, out=out, split=s, task=task, teacher=teacher,
+                              cot=cot, limit=limit, batch=batch, progress=progress)
+              for s in splits}
+    meta = {"name": dataset_name(task.name), "task": task.name, "request": request,
+            "counts": counts, "seconds": round(time.perf_counter() - t0, 2),
+            "fields": ["id", "index", "split", "recording", "agent_id", "frame", "t0",
+                       "label", "prompt", "steps", "annotation", "teacher",
+                       "teacher_version", "cot"]}
+    write_json(meta_path, meta)
+    return meta
+
+
+def parse_options(pairs: Sequence[str]) -> dict:
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--option {pair!r}: expected KEY=VALUE")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--windows", type=Path, required=True, help="prepared windows folder")
+    p.add_argument("--teacher", default="analytic", help="analytic | openai | local")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--no-cot", action="store_true", help="single-turn prompt (CoT ablation)")
+    p.add_argument("--limit", type=int, default=None, help="windows per split (spread evenly)")
+    p.add_argument("--split", action="append", choices=SPLITS, default=None,
+                   help="only these splits (repeatable; default all)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="teacher option, e.g. model=gpt-4-turbo max_concurrency=8")
+    p.add_argument("--features", action="store_true",
+                   help="also cache text-encoder features of the annotations")
+    p.add_argument("--encoder", default=None, help="HF folder (default: shipped MiniLM)")
+    p.add_argument("--pool", default="max", choices=("max", "mean"))
+    p.add_argument("--force", action="store_true", help="start over if OUT differs")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        meta = build_text_dataset(
+            windows=args.windows, out=args.out, teacher_name=args.teacher,
+            teacher_options=parse_options(args.option), cot=not args.no_cot,
+            limit=args.limit, splits=tuple(args.split or SPLITS), force=args.force,
+            progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from e
+    counts = ", ".join(f"{s} {n}" for s, n in meta["counts"].items())
+    print(f"{args.out}: {meta['name']} by {meta['request']['teacher']} "
+          f"({'CoT' if meta['request']['cot'] else 'no CoT'}): {counts}")
+    if args.features:
+        from cotdrive_jax.text.encoder import load_text_encoder
+        from cotdrive_jax.text.features import encode_dataset
+
+        paths = encode_dataset(args.out, encoder=load_text_encoder(args.encoder,
+                                                                    pool=args.pool),
+                               pool=args.pool)
+        print("features: " + ", ".join(f"{s} {p}" for s, p in paths.items()))
+
+
+if __name__ == "__main__":
+    main()

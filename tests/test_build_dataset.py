@@ -1,0 +1,101 @@
+"""Highway-Text / Urban-Text building: records, split alignment, resume after a kill."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from cotdrive_jax.data import store
+from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
+from cotdrive_jax.text import build_dataset as bd
+from cotdrive_jax.text import dialogue
+from cotdrive_jax.text.jsonl import read_jsonl
+from tests.window_fixtures import small_task, write_prepared
+
+COUNTS = {"train": 14, "val": 4, "test": 6}
+
+
+@pytest.fixture()
+def windows(tmp_path):
+    return write_prepared(tmp_path / "windows", small_task("highway"), COUNTS, seed=3)
+
+
+def test_records_follow_the_window_splits(windows, tmp_path):
+    meta = bd.build_text_dataset(windows=windows, out=tmp_path / "text", progress=False)
+    assert meta["name"] == "Highway-Text" and meta["counts"] == COUNTS
+    for split, n in COUNTS.items():
+        arrays = store.load_split(windows, split)
+        recs = read_jsonl(tmp_path / "text" / f"{split}.jsonl")
+        assert [r["index"] for r in recs] == list(range(n))
+        for r in recs:
+            i = r["index"]
+            assert r["split"] == split and r["id"] == bd.window_id(arrays, i)
+            assert r["label"] == {"lateral": LATERAL[arrays["lat"][i]],
+                                  "longitudinal": LONGITUDINAL[arrays["lon"][i]]}
+            assert list(r["steps"]) == list(dialogue.STEPS) and r["cot"] is True
+            dialogue.parse_annotation(r["annotation"])  # fixed sections, parseable
+            assert r["teacher"] == "analytic" and r["teacher_version"]
+            assert r["prompt"] and r["annotation"] not in r["prompt"]
+    # A rerun with the same arguments is a no-op.
+    assert bd.build_text_dataset(windows=windows, out=tmp_path / "text",
+                                 progress=False) == meta
+
+
+def test_resume_after_kill_annotates_only_what_is_missing(windows, tmp_path, monkeypatch):
+    out = tmp_path / "text"
+    full = bd.build_text_dataset(windows=windows, out=out, splits=("train",), progress=False)
+    reference = (out / "train.jsonl").read_text()
+    # Recreate the state a kill leaves: 5 records appended, a torn 6th, no final file.
+    lines = reference.splitlines(keepends=True)
+    (out / "meta.json").unlink()
+    (out / "train.jsonl").unlink()
+    (out / "train.jsonl.partial").write_text("".join(lines[:5]) + lines[5][:40])
+    asked = []
+    from cotdrive_jax.text.teachers import analytic
+
+    real = analytic.AnalyticTeacher.annotate_many
+
+    def counting(self, facts, *, cot=True):
+        asked.extend(facts)
+        yield from real(self, facts, cot=cot)
+
+    monkeypatch.setattr(analytic.AnalyticTeacher, "annotate_many", counting)
+    again = bd.build_text_dataset(windows=windows, out=out, splits=("train",), progress=False)
+    assert len(asked) == COUNTS["train"] - 5
+    assert (out / "train.jsonl").read_text() == reference  # byte-identical to no kill
+    assert again["counts"] == full["counts"]
+    assert not (out / "train.jsonl.partial").exists()
+
+
+def test_other_arguments_need_force_and_foreign_folders_are_kept(windows, tmp_path):
+    out = tmp_path / "text"
+    bd.build_text_dataset(windows=windows, out=out, limit=3, progress=False)
+    with pytest.raises(SystemExit, match="limit"):
+        bd.build_text_dataset(windows=windows, out=out, limit=4, progress=False)
+    meta = bd.build_text_dataset(windows=windows, out=out, limit=4, force=True,
+                                 progress=False)
+    assert meta["counts"] == {"train": 4, "val": 4, "test": 4}
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="did not write"):
+        bd.build_text_dataset(windows=windows, out=mine, progress=False)
+    assert (mine / "notes.txt").read_text() == "keep me"
+
+
+def test_no_cot_variant_and_limit_spread(windows, tmp_path):
+    meta = bd.build_text_dataset(windows=windows, out=tmp_path / "t", cot=False, limit=3,
+                                 splits=("train",), progress=False)
+    recs = read_jsonl(tmp_path / "t" / "train.jsonl")
+    assert [r["index"] for r in recs] == [0, 6, 13]  # spread over the split, not its head
+    assert all(r["cot"] is False and r["steps"] == {} for r in recs)
+    assert json.loads((tmp_path / "t" / "meta.json").read_text()) == meta
+
+
+def test_cli_reports_missing_windows(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        bd.main(["--windows", str(tmp_path / "nope"), "--out", str(tmp_path / "o"),
+                 "--no-progress"])
+    assert e.value.code == 2
+    assert "not a prepared windows directory" in capsys.readouterr().err
