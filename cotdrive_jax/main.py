@@ -5,10 +5,14 @@
 1. simulate SUMO highway scenes (highD format)      -> WORKDIR/scenes/
 2. read them back, cut labelled windows, TFDS build -> WORKDIR/windows/
 3. draw a test window with a lane change            -> WORKDIR/window.png
+4. Highway-Text: offline CoT teacher annotations    -> WORKDIR/text/highway/
+5. text-encoder features of those annotations      -> WORKDIR/text/highway/features/
+6. the no-CoT ablation on test windows and its
+   BERTScore against the CoT annotations            -> WORKDIR/text/bertscore_nocot_vs_cot.json
 
 Each stage is skipped when its output is complete and was made with the same arguments,
-so an interrupted run resumes where it stopped. Later stages (teacher annotations, text
-features, training, evaluation) join this job as they land.
+so an interrupted run resumes where it stopped. Later stages (student LM, training,
+evaluation) join this job as they land.
 """
 
 from __future__ import annotations
@@ -63,12 +67,61 @@ def picture_stage(workdir: Path, windows: Path, meta: dict) -> Path:
     return path
 
 
+def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
+               splits: tuple[str, ...] | None = None) -> Path:
+    from cotdrive_jax.data.tasks import SPLITS
+    from cotdrive_jax.text.build_dataset import build_text_dataset
+
+    out = workdir / "text" / ("highway" if cot else "highway_nocot")
+    meta = build_text_dataset(windows=windows, out=out, teacher_name="analytic", cot=cot,
+                              limit=limit, splits=splits or SPLITS)
+    counts = ", ".join(f"{k} {v}" for k, v in meta["counts"].items())
+    log.info("text: %s (%s) by %s: %s -> %s", meta["name"], "CoT" if cot else "no CoT",
+             meta["request"]["teacher"], counts, out)
+    return out
+
+
+def features_stage(text: Path) -> dict:
+    from cotdrive_jax.text.encoder import load_text_encoder
+    from cotdrive_jax.text.features import encode_dataset
+
+    paths = encode_dataset(text, encoder=load_text_encoder(None, pool="max"), pool="max")
+    log.info("features: %s", ", ".join(f"{k} {v}" for k, v in paths.items()))
+    return paths
+
+
+def bertscore_stage(workdir: Path, cot: Path, nocot: Path) -> dict:
+    from cotdrive_jax.io_utils import write_json
+    from cotdrive_jax.text.evaluate import bertscore, paired_texts
+
+    out = workdir / "text" / "bertscore_nocot_vs_cot.json"
+    request = {"pred": str(nocot), "ref": str(cot),
+               "pred_meta": json.loads((nocot / "meta.json").read_text())["request"],
+               "ref_meta": json.loads((cot / "meta.json").read_text())["request"]}
+    if out.exists() and json.loads(out.read_text()).get("request") == request:
+        result = json.loads(out.read_text())
+    else:
+        ids, cands, refs, _ = paired_texts(pred=nocot, ref=cot, split="test",
+                                            skip_unmatched=True)
+        result = bertscore(candidates=cands, references=refs)
+        result.update(request=request, ids=ids)
+        write_json(out, result)
+    log.info("BERTScore no-CoT vs CoT annotations, %d test windows (%s, layer %d): "
+             "P %.4f R %.4f F1 %.4f -> %s", result["pairs"], Path(result["model"]).parent.name,
+             result["num_layers"], result["precision"], result["recall"], result["f1"], out)
+    return result
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/sumo_highway")
     p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes recorded")
     p.add_argument("--lanes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--text-limit", type=int, default=None,
+                   help="annotate and encode at most N windows per split (default: all)")
+    p.add_argument("--ablation-windows", type=int, default=300,
+                   help="test windows annotated without CoT for the BERTScore comparison")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     workdir = Path(args.workdir)
@@ -76,8 +129,14 @@ def main(argv=None) -> None:
     scenes = simulate_stage(workdir, minutes=args.minutes, seed=args.seed, lanes=args.lanes)
     windows, meta = windows_stage(workdir, scenes, seed=args.seed)
     png = picture_stage(workdir, windows, meta)
+    text = text_stage(workdir, windows, cot=True, limit=args.text_limit)
+    features_stage(text)
+    nocot = text_stage(workdir, windows, cot=False, limit=args.ablation_windows,
+                       splits=("test",))
+    score = bertscore_stage(workdir, text, nocot)
     print(f"done in {time.perf_counter() - t0:.0f} s: scenes {scenes}, windows and TFDS "
-          f"build {windows}, picture {png}")
+          f"build {windows}, picture {png}, Highway-Text and features {text}, no-CoT "
+          f"BERTScore F1 {score['f1']:.4f} vs CoT")
 
 
 if __name__ == "__main__":

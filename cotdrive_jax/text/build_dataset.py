@@ -65,7 +65,8 @@ def select_indices(n: int, limit: int | None) -> np.ndarray:
 
 
 def window_id(arrays: dict[str, np.ndarray], i: int) -> str:
-    return f"r{int(arrays['recording'][i])}-a{int(arrays['agent_id'][i])}-f{int(arrays['frame'][i])}"
+    rec, agent, frame = (int(arrays[k][i]) for k in ("recording", "agent_id", "frame"))
+    return f"r{rec}-a{agent}-f{frame}"
 
 
 def make_record(*, arrays: dict[str, np.ndarray], index: int, split: str, facts,

@@ -82,8 +82,13 @@ def _records(path: Path, split: str) -> tuple[Path, list[dict]]:
 
 
 def paired_texts(*, pred: Path, ref: Path, split: str, field: str = "annotation",
-                 ref_field: str | None = None) -> tuple[list[str], list[str], list[str], int]:
-    """(ids, candidates, references, references without a prediction), paired by id."""
+                 ref_field: str | None = None, skip_unmatched: bool = False,
+                 ) -> tuple[list[str], list[str], list[str], int]:
+    """(ids, candidates, references, references without a prediction), paired by id.
+
+    A prediction without a reference is an error unless `skip_unmatched` (for comparing
+    two datasets annotated over different subsets of one split).
+    """
     ref_field = ref_field or field
     pred_file, preds = _records(pred, split)
     ref_file, refs = _records(ref, split)
@@ -97,6 +102,8 @@ def paired_texts(*, pred: Path, ref: Path, split: str, field: str = "annotation"
         if "id" not in rec or field not in rec:
             raise ValueError(f"{pred_file}:{line}: record lacks 'id' or '{field}'")
         if rec["id"] not in by_id:
+            if skip_unmatched:
+                continue
             raise ValueError(f"{pred_file}:{line}: id {rec['id']!r} has no reference in "
                              f"{ref_file}")
         ids.append(rec["id"])
