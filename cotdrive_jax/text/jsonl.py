@@ -69,7 +69,7 @@ class JsonlAppender:
         self._f = self.path.open("ab")
 
     def write(self, records: Iterable[dict]) -> None:
-        blob = b"".join(json.dumps(r, ensure_ascii=False, sort_keys=True).encode() + b"\n"
+        blob = b"".join(json.dumps(r, ensure_ascii=False).encode() + b"\n"
                         for r in records)
         if blob:
             self._f.write(blob)
@@ -90,4 +90,4 @@ def write_jsonl(path: str | os.PathLike, records: Iterable[dict]) -> None:
     """Write a whole file atomically."""
     with atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as f:
         for r in records:
-            f.write(json.dumps(r, ensure_ascii=False, sort_keys=True) + "\n")
+            f.write(json.dumps(r, ensure_ascii=False) + "\n")
