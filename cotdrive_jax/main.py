@@ -81,11 +81,14 @@ def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
     return out
 
 
-def features_stage(text: Path) -> dict:
+def features_stage(text: Path, *, dtype: str) -> dict:
     from cotdrive_jax.text.encoder import load_text_encoder
     from cotdrive_jax.text.features import encode_dataset
 
-    paths = encode_dataset(text, encoder=load_text_encoder(None, pool="max"), pool="max")
+    # bf16 by default: 2.5x the fp32 rate here, features within cosine 0.99998 of fp32
+    # (bench/text_encoder.py measures both).
+    encoder = load_text_encoder(None, pool="max", dtype=dtype)
+    paths = encode_dataset(text, encoder=encoder, pool="max", progress=True)
     log.info("features: %s", ", ".join(f"{k} {v}" for k, v in paths.items()))
     return paths
 
@@ -122,6 +125,7 @@ def main(argv=None) -> None:
                    help="annotate and encode at most N windows per split (default: all)")
     p.add_argument("--ablation-windows", type=int, default=300,
                    help="test windows annotated without CoT for the BERTScore comparison")
+    p.add_argument("--encoder-dtype", default="bfloat16", choices=("bfloat16", "float32"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     workdir = Path(args.workdir)
@@ -130,7 +134,7 @@ def main(argv=None) -> None:
     windows, meta = windows_stage(workdir, scenes, seed=args.seed)
     png = picture_stage(workdir, windows, meta)
     text = text_stage(workdir, windows, cot=True, limit=args.text_limit)
-    features_stage(text)
+    features_stage(text, dtype=args.encoder_dtype)
     nocot = text_stage(workdir, windows, cot=False, limit=args.ablation_windows,
                        splits=("test",))
     score = bertscore_stage(workdir, text, nocot)

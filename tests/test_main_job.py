@@ -11,14 +11,19 @@ from cotdrive_jax import main as main_job
 from cotdrive_jax.data import pipeline, store
 from cotdrive_jax.data.tasks import LATERAL
 from cotdrive_jax.data.tfds_builders import load_tfds_source
+from cotdrive_jax.text.dialogue import parse_annotation
+from cotdrive_jax.text.features import load_features
+from cotdrive_jax.text.jsonl import read_jsonl
 
 pytestmark = pytest.mark.slow
+# Few annotated windows: the text stages are tested in full elsewhere.
+ARGS = ["--minutes", "1.5", "--seed", "3", "--text-limit", "10", "--ablation-windows", "6"]
 
 
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
     wd = tmp_path_factory.mktemp("main_job")
-    main_job.main(["--workdir", str(wd), "--minutes", "1.5", "--seed", "3"])
+    main_job.main(ARGS + ["--workdir", str(wd)])
     return wd
 
 
@@ -57,7 +62,7 @@ def test_lateral_labels_agree_with_geometry(workdir):
 
 def test_rerun_is_a_no_op_and_loader_works(workdir):
     before = (workdir / "windows" / "meta.json").stat().st_mtime_ns
-    main_job.main(["--workdir", str(workdir), "--minutes", "1.5", "--seed", "3"])
+    main_job.main(ARGS + ["--workdir", str(workdir)])
     assert (workdir / "windows" / "meta.json").stat().st_mtime_ns == before
     sim = json.loads((workdir / "scenes" / "simulation.json").read_text())
     assert sim["params"]["seed"] == 3
@@ -65,3 +70,19 @@ def test_rerun_is_a_no_op_and_loader_works(workdir):
                                   batch_size=16, shuffle=True, seed=0)
     batch = next(iter(loader))
     assert batch["hist"].shape == (16, 9, 16, 6) and batch["hist_valid"].dtype == bool
+
+
+def test_text_stages(workdir):
+    text = workdir / "text" / "highway"
+    meta = json.loads((text / "meta.json").read_text())
+    assert meta["name"] == "Highway-Text" and meta["request"]["teacher"] == "analytic"
+    recs = read_jsonl(text / "test.jsonl")
+    assert len(recs) == meta["counts"]["test"] == 10
+    parse_annotation(recs[0]["annotation"])
+    features = load_features(text, "test")
+    n_test = store.split_len(workdir / "windows", "test")
+    assert features.shape == (n_test, 384)  # row = window index; unannotated rows NaN
+    rows = [r["index"] for r in recs]
+    assert np.isfinite(features[rows]).all()
+    score = json.loads((workdir / "text" / "bertscore_nocot_vs_cot.json").read_text())
+    assert 0 < score["pairs"] <= 6 and 0.3 < score["f1"] <= 1.0
