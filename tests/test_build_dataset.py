@@ -99,3 +99,12 @@ def test_cli_reports_missing_windows(tmp_path, capsys):
                  "--no-progress"])
     assert e.value.code == 2
     assert "not a prepared windows directory" in capsys.readouterr().err
+
+
+def test_urban_text(tmp_path):
+    windows = write_prepared(tmp_path / "w", small_task("urban"), {"train": 5, "test": 3})
+    meta = bd.build_text_dataset(windows=windows, out=tmp_path / "t", splits=("train", "test"),
+                                 progress=False)
+    assert meta["name"] == "Urban-Text" and meta["counts"] == {"train": 5, "test": 3}
+    for r in read_jsonl(tmp_path / "t" / "test.jsonl"):
+        assert dialogue.parse_annotation(r["annotation"])["Scene"].startswith("urban")

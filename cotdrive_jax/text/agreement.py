@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -167,19 +166,6 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _parse_options(pairs: Sequence[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--option expects KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cotdrive_jax.text.agreement",
                                  description=__doc__.split("\n\n")[0])
@@ -192,11 +178,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-cot", action="store_true", help="the single-turn variant")
     ap.add_argument("--json", type=Path, default=None, help="also write the report here")
     args = ap.parse_args(argv)
-    from cotdrive_jax.text.teachers import get_teacher
+    from cotdrive_jax.text.teachers import get_teacher, parse_options
 
     task = store.task_from_meta(store.load_meta(args.windows))
     arrays = store.load_split(args.windows, args.split)
-    teacher = get_teacher(args.teacher, **_parse_options(args.option))
+    teacher = get_teacher(args.teacher, **parse_options(args.option))
     indices = spread_indices(len(arrays["lat"]), args.limit)
     report = evaluate_teacher(teacher, arrays, task, indices, cot=not args.no_cot)
     report.update(windows_dir=str(args.windows), split=args.split)

@@ -39,8 +39,10 @@ from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
 from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, write_json
 from cotdrive_jax.text import dialogue
+from cotdrive_jax.text.agreement import spread_indices
 from cotdrive_jax.text.facts import facts_from_split
 from cotdrive_jax.text.jsonl import JsonlAppender, read_jsonl, repair_tail, write_jsonl
+from cotdrive_jax.text.teachers import get_teacher, parse_options
 
 log = logging.getLogger(__name__)
 
@@ -55,13 +57,6 @@ def dataset_name(task_name: str) -> str:
 def windows_fingerprint(windows: Path) -> str:
     """Hash of the windows' meta.json: it records inputs, options, seed and counts."""
     return hashlib.sha256((windows / "meta.json").read_bytes()).hexdigest()[:16]
-
-
-def select_indices(n: int, limit: int | None) -> np.ndarray:
-    """All rows, or `limit` rows spread evenly over the split (so over its recordings)."""
-    if limit is None or limit >= n:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max(limit, 1)).round().astype(np.int64))
 
 
 def window_id(arrays: dict[str, np.ndarray], i: int) -> str:
@@ -115,7 +110,7 @@ def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bo
     partial = out / f"{split}.jsonl.partial"
     done = {r["index"] for r in repair_tail(partial)}
     arrays = store.load_split(windows, split)
-    wanted = select_indices(len(arrays["lat"]), limit)
+    wanted = spread_indices(len(arrays["lat"]), limit)
     todo = np.array([i for i in wanted if int(i) not in done], dtype=np.int64)
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="scene",
                desc=f"{dataset_name(task.name)} {split}", disable=not progress)
@@ -143,8 +138,6 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
                        limit: int | None = None, splits: Sequence[str] = SPLITS,
                        batch: int = 256, force: bool = False, progress: bool = True) -> dict:
     """Annotate every (or `limit` per split) window of `windows`; returns meta.json."""
-    from cotdrive_jax.text.teachers import get_teacher
-
     windows, out = Path(windows), Path(out)
     wmeta = store.load_meta(windows)
     task = store.task_from_meta(wmeta)
@@ -168,19 +161,6 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
                        "teacher_version", "cot"]}
     write_json(meta_path, meta)
     return meta
-
-
-def parse_options(pairs: Sequence[str]) -> dict:
-    options = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--option {pair!r}: expected KEY=VALUE")
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
-    return options
 
 
 def main(argv=None) -> None:

@@ -9,6 +9,8 @@ Backends are imported on first use, so importing this package pulls in none of t
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from typing import Any
 
 from cotdrive_jax.text.teachers.base import ChatTeacher, Teacher
@@ -32,4 +34,18 @@ def get_teacher(name: str, **options: Any) -> Teacher:
     raise ValueError(f"unknown teacher {name!r}; choose one of {list(TEACHERS)}")
 
 
-__all__ = ["TEACHERS", "ChatTeacher", "Teacher", "get_teacher"]
+def parse_options(pairs: Sequence[str]) -> dict[str, Any]:
+    """`--option KEY=VALUE` pairs -> keyword options; values parse as JSON where they can."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--option expects KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+__all__ = ["TEACHERS", "ChatTeacher", "Teacher", "get_teacher", "parse_options"]
