@@ -73,8 +73,10 @@ def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
     from cotdrive_jax.text.build_dataset import build_text_dataset
 
     out = workdir / "text" / ("highway" if cot else "highway_nocot")
+    # force: this is the job's own folder; a changed request (teacher version, limit)
+    # rebuilds the annotations, and the content-keyed feature cache beside them is kept.
     meta = build_text_dataset(windows=windows, out=out, teacher_name="analytic", cot=cot,
-                              limit=limit, splits=splits or SPLITS)
+                              limit=limit, splits=splits or SPLITS, force=True)
     counts = ", ".join(f"{k} {v}" for k, v in meta["counts"].items())
     log.info("text: %s (%s) by %s: %s -> %s", meta["name"], "CoT" if cot else "no CoT",
              meta["request"]["teacher"], counts, out)

@@ -73,8 +73,11 @@ def test_other_arguments_need_force_and_foreign_folders_are_kept(windows, tmp_pa
     bd.build_text_dataset(windows=windows, out=out, limit=3, progress=False)
     with pytest.raises(SystemExit, match="limit"):
         bd.build_text_dataset(windows=windows, out=out, limit=4, progress=False)
+    (out / "features").mkdir()
+    (out / "features" / "cached.npz").write_bytes(b"x")  # content-keyed: survives --force
     meta = bd.build_text_dataset(windows=windows, out=out, limit=4, force=True,
                                  progress=False)
+    assert (out / "features" / "cached.npz").read_bytes() == b"x"
     assert meta["counts"] == {"train": 4, "val": 4, "test": 4}
     mine = tmp_path / "mine"
     mine.mkdir()

@@ -120,9 +120,18 @@ def test_answers_are_deterministic_and_reference_numbers(teacher):
     assert 40 <= words <= 130, words
 
 
-def test_no_cot_variant_gives_the_same_annotation(teacher):
+def test_no_cot_variant_skips_the_interaction_reasoning(teacher):
+    # One pass over the target's own motion: the same layout, but the cut-in that the
+    # interaction step finds is missed, and headway / urgency are not assessed.
     f = scene_facts(ts.cut_in(HIGHWAY), HIGHWAY)
-    assert teacher.annotate(f, cot=False).annotation == teacher.annotate(f).annotation
+    direct, cot = teacher.annotate(f, cot=False), teacher.annotate(f)
+    assert list(direct.answers) == [dialogue.DIRECT]
+    d, c = dialogue.parse_annotation(direct.annotation), dialogue.parse_annotation(cot.annotation)
+    assert "cutting in" in c["Interaction"] and "cutting in" not in d["Interaction"]
+    assert "THW" in c["Risk"] and "THW" not in d["Risk"]
+    assert dialogue.annotation_risk(direct.annotation) == "high"  # TTC alone says so here
+    empty = scene_facts(ts.empty_highway(HIGHWAY), HIGHWAY)
+    assert dialogue.annotation_risk(teacher.annotate(empty, cot=False).annotation) == "low"
 
 
 def test_registry_and_annotate_many(teacher):

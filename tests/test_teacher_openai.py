@@ -399,7 +399,12 @@ def test_chat_teacher_runs_the_dialogue_against_the_server(tmp_path):
     from cotdrive_jax.text import dialogue
     from cotdrive_jax.text.facts import scene_facts
     from cotdrive_jax.text.teachers import ChatTeacher, Teacher, get_teacher
-    from cotdrive_jax.text.teachers.analytic import AnalyticTeacher, answers, reason
+    from cotdrive_jax.text.teachers.analytic import (
+        AnalyticTeacher,
+        answers,
+        reason,
+        reason_direct,
+    )
     from tests import text_scenes as ts
 
     task = get_task("highway")
@@ -414,7 +419,7 @@ def test_chat_teacher_runs_the_dialogue_against_the_server(tmp_path):
         scripted[dialogue.step_message(dialogue.STEPS[0], f)["content"]] = [
             replies[s] for s in dialogue.STEPS]
         scripted[dialogue.step_message(dialogue.DIRECT, f)["content"]] = [
-            replies[dialogue.DIRECT]]
+            answers(f, reason_direct(f))[dialogue.DIRECT]]
     correction = dialogue.prompts().correction.template.split("$error")[0]
 
     def responder(messages):

@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 DATASET_NAMES = {"highway": "Highway-Text", "urban": "Urban-Text"}
 BUILD_FILE = "build.json"  # the arguments a partial build was started with
+FEATURES_DIR = "features"  # text.features' content-hash cache beside the annotations
 
 
 def dataset_name(task_name: str) -> str:
@@ -96,7 +97,10 @@ def _prepare_out(out: Path, request: dict, force: bool) -> None:
     if out.exists() and any(p.name != OUTPUT_MARKER for p in out.iterdir()):
         if not force and not build.exists():
             raise SystemExit(f"{out} is an output of another kind; pass --force to replace it")
-        shutil.rmtree(out)
+        for p in out.iterdir():
+            # The feature cache is keyed by annotation content: still valid, kept.
+            if p.name not in (OUTPUT_MARKER, FEATURES_DIR):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
     out.mkdir(parents=True, exist_ok=True)
     (out / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
     write_json(build, request)

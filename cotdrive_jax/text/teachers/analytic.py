@@ -49,7 +49,7 @@ from cotdrive_jax.text.facts import (
     traffic_level,
 )
 
-VERSION = "1"  # bump when the reasoning or its wording changes (part of teacher.version)
+VERSION = "2"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
 MAX_LISTED = 6  # agents named in an answer's lists (most urgent first); the rest counted
 
@@ -120,6 +120,7 @@ class Reasoning:
     min_ttc: tuple[int, float] | None  # (slot, s)
     min_thw: tuple[int, float] | None
     risk: str
+    chain_of_thought: bool = True  # False: reason_direct's one pass (the CoT ablation)
 
 
 def _desired_speed(v: float, accel_mean: float, p: AnalyticParams) -> float:
@@ -345,6 +346,57 @@ def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reas
         conflict_s=conflict_s, yields=yields, lateral=lateral, lateral_why=why, turn_deg=turn_deg,
         ratio=ratio, mean_future_speed=mean_future, longitudinal=longitudinal, future=future,
         urgency=urg, scene_urgency=scene_u, min_ttc=min_ttc, min_thw=min_thw, risk=risk)
+
+
+def reason_direct(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reasoning:
+    """The no-CoT answer: one pass over the target's own motion.
+
+    It skips what the dialogue's steps spell out, which is what the paper's CoT ablation
+    takes away: no interaction analysis (no IDM response to the leader, no MOBIL, no
+    cut-ins, no gap acceptance) and no risk assessment beyond the nearest TTC. Lateral
+    comes from the target's own cues, speed and turn rate are held at their current
+    trend (constant acceleration, constant turn rate).
+    """
+    p = params
+    t = facts.target
+    dt = 1.0 / facts.rate_hz
+    steps = int(round(max(facts.horizons_s) * facts.rate_hz))
+    times = (np.arange(steps) + 1) * dt
+    highway = facts.road == "highway"
+    leader = _nearest(facts.neighbours, lane=0, ahead=True) if highway else None
+    a0 = float(np.clip(t.accel_mean, -8.0, 4.0))
+    speeds = np.maximum(t.speed + a0 * times, 0.0)
+    dist = np.cumsum(speeds * dt)
+    turn_deg = 0.0
+    if highway:
+        lateral, why = "keep", "none"
+        if t.lane_change is not None:
+            lateral, why = t.lane_change, "lane change seen"
+        elif abs(t.vx) >= p.lane_cue_mps:
+            lateral, why = ("right" if t.vx > 0 else "left"), "lateral drift"
+        x = t.vx * times
+        y = dist
+    else:
+        turn_deg = t.yaw_rate_deg_s * max(facts.horizons_s)
+        lateral, why = "keep", "none"
+        if t.speed > 0.5 and abs(turn_deg) > 30.0:
+            lateral, why = ("left" if turn_deg > 0 else "right"), "turn"
+        x, y = dm.along_turn(dist, yaw_rate=math.radians(t.yaw_rate_deg_s),
+                             yaw_tau_s=math.inf, dt=dt)
+    future = tuple((int(h), round(float(x[int(round(h / dt)) - 1]), 1) + 0.0,
+                    round(float(y[int(round(h / dt)) - 1]), 1) + 0.0)
+                   for h in facts.horizons_s)
+    ratio = _speed_ratio(float(np.mean(speeds)), t.speed_mean)
+    ttcs = [(n.slot, n.ttc) for n in facts.neighbours if n.ttc is not None]
+    min_ttc = min(ttcs, key=lambda s: (s[1], s[0])) if ttcs else None
+    level = dm.risk_from_thresholds(ttc_s=min_ttc[1] if min_ttc else math.inf,
+                                    thw_s=math.inf)
+    return Reasoning(
+        desired_speed=t.speed, leader=leader, accel_idm=a0, options=(), conflict=None,
+        conflict_s=None, yields=False, lateral=lateral, lateral_why=why, turn_deg=turn_deg,
+        ratio=ratio, mean_future_speed=float(np.mean(speeds)),
+        longitudinal=_classify_ratio(ratio), future=future, urgency=(), scene_urgency=0.0,
+        min_ttc=min_ttc, min_thw=None, risk=RISK_LEVELS[level], chain_of_thought=False)
 
 
 def _predicted_turn_deg(t, horizon: float, p: AnalyticParams) -> float:
@@ -718,9 +770,10 @@ def annotation_text(facts: SceneFacts, r: Reasoning) -> str:
     for n in extra:
         inter += f"; {agent_name(n)} {_place(facts, n)}: {_other_verdict(facts, r, n)}"
     risk_bits = [f"TTC {_f(r.min_ttc[1])} s ({_name_slot(facts, r.min_ttc[0])})"
-                 if r.min_ttc else "no closing TTC",
-                 f"THW {_f(r.min_thw[1], 2)} s" if r.min_thw else "no headway constraint",
-                 f"urgency {_f(r.scene_urgency, 2)}"]
+                 if r.min_ttc else "no closing TTC"]
+    if r.chain_of_thought:  # headway and urgency are the risk step's assessment
+        risk_bits += [f"THW {_f(r.min_thw[1], 2)} s" if r.min_thw else "no headway constraint",
+                      f"urgency {_f(r.scene_urgency, 2)}"]
     future = "; ".join(f"{h}s ({_f(x)}, {_f(y)})" for h, x, y in r.future)
     what = {"keep": "keeps its lane" if facts.road == "highway" else "goes straight",
             "left": "changes to the left lane" if facts.road == "highway" else "turns left",
@@ -783,7 +836,7 @@ class AnalyticTeacher:
         self.version = f"analytic-{VERSION}+{prompts().version}"
 
     def annotate(self, facts: SceneFacts, *, cot: bool = True) -> DialogueResult:
-        r = reason(facts, self.params)
+        r = reason(facts, self.params) if cot else reason_direct(facts, self.params)
         backend = _Scripted(self.name, self.version, answers(facts, r, self.params), cot)
         return run_dialogue(backend, facts, cot=cot)
 
