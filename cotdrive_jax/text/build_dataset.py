@@ -182,6 +182,8 @@ def main(argv=None) -> None:
                    help="also cache text-encoder features of the annotations")
     p.add_argument("--encoder", default=None, help="HF folder (default: shipped MiniLM)")
     p.add_argument("--pool", default="max", choices=("max", "mean"))
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+                   help="encoder compute dtype (bf16: ~2.5x faster here, cosine 0.99998)")
     p.add_argument("--force", action="store_true", help="start over if OUT differs")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -202,9 +204,9 @@ def main(argv=None) -> None:
         from cotdrive_jax.text.encoder import load_text_encoder
         from cotdrive_jax.text.features import encode_dataset
 
-        paths = encode_dataset(args.out, encoder=load_text_encoder(args.encoder,
-                                                                    pool=args.pool),
-                               pool=args.pool)
+        encoder = load_text_encoder(args.encoder, pool=args.pool, dtype=args.dtype)
+        paths = encode_dataset(args.out, encoder=encoder, pool=args.pool,
+                               progress=not args.no_progress)
         print("features: " + ", ".join(f"{s} {p}" for s, p in paths.items()))
 
 
