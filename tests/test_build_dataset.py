@@ -111,3 +111,36 @@ def test_urban_text(tmp_path):
     assert meta["name"] == "Urban-Text" and meta["counts"] == {"train": 5, "test": 3}
     for r in read_jsonl(tmp_path / "t" / "test.jsonl"):
         assert dialogue.parse_annotation(r["annotation"])["Scene"].startswith("urban")
+
+
+def test_teacher_options_are_part_of_the_request(windows, tmp_path):
+    out = tmp_path / "t"
+    bd.build_text_dataset(windows=windows, out=out, splits=("val",), progress=False)
+    with pytest.raises(SystemExit, match="teacher_options"):
+        bd.build_text_dataset(windows=windows, out=out, splits=("val",), progress=False,
+                              teacher_options={"desired_frac": 0.5})
+
+
+def test_a_scene_the_parser_keeps_rejecting_is_recorded_and_skipped(windows, tmp_path,
+                                                                    monkeypatch):
+    from cotdrive_jax.text.facts import facts_from_split
+    from cotdrive_jax.text.teachers import analytic
+
+    arrays = store.load_split(windows, "test")
+    task = store.task_from_meta(store.load_meta(windows))
+    bad = facts_from_split(arrays, task, [2])[0]
+    real = analytic.AnalyticTeacher.annotate
+
+    def flaky(self, facts, *, cot=True):
+        if facts == bad:
+            raise dialogue.SectionError("prediction answer: missing section [Reasoning]")
+        return real(self, facts, cot=cot)
+
+    monkeypatch.setattr(analytic.AnalyticTeacher, "annotate", flaky)
+    out = tmp_path / "t"
+    meta = bd.build_text_dataset(windows=windows, out=out, splits=("test",), progress=False)
+    assert meta["counts"] == {"test": COUNTS["test"] - 1} and meta["failed"] == {"test": 1}
+    assert [r["index"] for r in read_jsonl(out / "test.jsonl")] == [0, 1, 3, 4, 5]
+    (failure,) = read_jsonl(out / "test.failed.jsonl")
+    assert failure["index"] == 2 and "[Reasoning]" in failure["error"]
+    assert failure["id"] == bd.window_id(arrays, 2)

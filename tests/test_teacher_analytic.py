@@ -44,6 +44,17 @@ def test_obvious_cut_in_is_high_risk_and_brakes(teacher):
     assert r.accel_idm < -1.0  # IDM brakes for the car cutting in
 
 
+@pytest.mark.parametrize("y", [3.0, 0.0])
+def test_cut_in_from_alongside_is_high_risk(teacher, y):
+    # Bumpers overlap, so there is no gap ahead to close: the risk is the sideways one.
+    w = ts.window(HIGHWAY, ts.Agent(speed=27.0), [ts.Agent(x=-2.6, y=y, speed=27.0, vx=0.8)])
+    f = scene_facts(w, HIGHWAY)
+    n = f.neighbours[0]
+    assert n.relation == "alongside" and n.cut_in
+    assert n.ttc == pytest.approx((2.6 - 1.8) / 0.8, abs=0.05)  # clearance / drift
+    assert dialogue.annotation_risk(teacher.annotate(f).annotation) == "high"
+
+
 def test_empty_road_is_low_risk_and_says_so(teacher):
     result = _annotate(teacher, ts.empty_highway(HIGHWAY))
     assert dialogue.annotation_risk(result.annotation) == "low"

@@ -87,9 +87,12 @@ def test_masks_are_obeyed_never_zero_as_data():
     f = scene_facts(w, HIGHWAY)
     assert [n.slot for n in f.neighbours] == [1, 2]
     assert f.neighbours[0].history_s == pytest.approx((HIGHWAY.hist_steps - 5) * HIGHWAY.dt)
-    assert f == scene_facts(ts.cut_in(HIGHWAY) | {k: w[k] for k in ("hist", "hist_valid",
-                                                                    "lane_valid",
-                                                                    "agent_size")}, HIGHWAY)
+    # Other junk in the same masked places gives the same facts: they are never read.
+    other = {k: v.copy() for k, v in w.items()}
+    other["hist"][1, :4] = 1e6
+    other["hist"][5] = -7.0
+    other["agent_size"][5] = 3.0
+    assert scene_facts(other, HIGHWAY) == f
 
 
 def test_facts_never_read_the_future_or_the_labels():

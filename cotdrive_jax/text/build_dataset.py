@@ -17,7 +17,14 @@ and OUT/meta.json. The splits are the window splits (70/10/20 by vehicle, data/s
 Resumable: records are appended to OUT/{split}.jsonl.partial with an fsync per batch; a
 rerun with the same arguments skips the windows already annotated (a torn last line from
 a kill is dropped), and a split is renamed into place only once complete. Different
-arguments against an existing OUT stop with an error unless --force starts over.
+arguments (teacher, version, options, limit, ...) against an existing OUT stop with an
+error unless --force starts over; a restart keeps the content-keyed feature cache.
+
+A scene whose answers the section parser keeps rejecting (after the backend's re-asks) is
+listed in OUT/{split}.failed.jsonl with its window id and the error, and the build goes
+on; bad windows and an endpoint that stays down stop it instead, losing nothing written.
+The openai teacher's answer cache defaults to OUT.answers.jsonl beside OUT, so paid
+answers survive --force and a killed run asks nothing twice.
 """
 
 from __future__ import annotations
@@ -81,8 +88,13 @@ def make_record(*, arrays: dict[str, np.ndarray], index: int, split: str, facts,
     }
 
 
-def _prepare_out(out: Path, request: dict, force: bool) -> None:
-    """Create OUT, or check that its partial build was started with the same request."""
+def _prepare_out(out: Path, request: dict, force: bool, keep: set[str]) -> None:
+    """Check that OUT's partial build was started with the same request, or start over.
+
+    `keep` names entries that survive a restart: the marker, the feature cache (keyed by
+    annotation content, so still valid; only its per-split tables are stale) and an
+    answer cache the user put inside OUT.
+    """
     check_replaceable(out)
     build = out / BUILD_FILE
     if build.exists():
@@ -94,16 +106,43 @@ def _prepare_out(out: Path, request: dict, force: bool) -> None:
                              if previous.get(k) != request.get(k))
             raise SystemExit(f"{out} holds a build with other arguments ({', '.join(changed)} "
                              f"differ); pass --force to start over or choose another --out")
-    if out.exists() and any(p.name != OUTPUT_MARKER for p in out.iterdir()):
+    if out.exists() and any(p.name not in keep for p in out.iterdir()):
         if not force and not build.exists():
             raise SystemExit(f"{out} is an output of another kind; pass --force to replace it")
         for p in out.iterdir():
-            # The feature cache is keyed by annotation content: still valid, kept.
-            if p.name not in (OUTPUT_MARKER, FEATURES_DIR):
+            if p.name not in keep:
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
+        for stale in [*out.glob(f"{FEATURES_DIR}/*/*.npy"),
+                      *out.glob(f"{FEATURES_DIR}/*/features.json")]:
+            stale.unlink()
+    _mark(out)
+    write_json(build, request)
+
+
+def _mark(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
-    write_json(build, request)
+
+
+def _annotate_chunk(teacher, facts: list, *, cot: bool) -> tuple[dict, dict]:
+    """{k: result} and {k: error} for one chunk. A scene whose answers the section parser
+    keeps rejecting is recorded as failed and the build goes on; anything else (bad input,
+    an endpoint that stays down) stops it, with everything before it already on disk."""
+    results: dict[int, dialogue.DialogueResult] = {}
+    try:
+        results.update(teacher.annotate_many(facts, cot=cot))
+        return results, {}
+    except dialogue.SectionError:
+        pass
+    errors = {}
+    for k, f in enumerate(facts):  # one by one, to find the scenes that fail
+        if k in results:
+            continue
+        try:
+            results[k] = teacher.annotate(f, cot=cot)
+        except dialogue.SectionError as e:
+            errors[k] = f"{type(e).__name__}: {e}"
+    return results, errors
 
 
 def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bool,
@@ -112,26 +151,37 @@ def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bo
     if final.exists():
         return len(read_jsonl(final))
     partial = out / f"{split}.jsonl.partial"
-    done = {r["index"] for r in repair_tail(partial)}
+    failed_path = out / f"{split}.failed.jsonl"
+    done = {r["index"] for r in repair_tail(partial)} | {
+        r["index"] for r in repair_tail(failed_path)}
     arrays = store.load_split(windows, split)
     wanted = spread_indices(len(arrays["lat"]), limit)
     todo = np.array([i for i in wanted if int(i) not in done], dtype=np.int64)
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="scene",
                desc=f"{dataset_name(task.name)} {split}", disable=not progress)
-    with JsonlAppender(partial) as sink:
+    with JsonlAppender(partial) as sink, JsonlAppender(failed_path) as failures:
         for start in range(0, len(todo), batch):
             chunk = todo[start:start + batch]
             facts = facts_from_split(arrays, task, chunk)
-            records = []
-            for k, result in teacher.annotate_many(facts, cot=cot):
-                records.append(make_record(arrays=arrays, index=int(chunk[k]), split=split,
-                                           facts=facts[k], result=result))
-            sink.write(records)
-            bar.update(len(records))
+            results, errors = _annotate_chunk(teacher, facts, cot=cot)
+            sink.write([make_record(arrays=arrays, index=int(chunk[k]), split=split,
+                                    facts=facts[k], result=results[k]) for k in sorted(results)])
+            failures.write([{"id": window_id(arrays, int(chunk[k])), "index": int(chunk[k]),
+                             "split": split, "error": errors[k]} for k in sorted(errors)])
+            bar.update(len(chunk))
     bar.close()
     records = sorted(repair_tail(partial), key=lambda r: r["index"])
-    if len(records) != len(wanted):
-        raise RuntimeError(f"{partial}: {len(records)} records for {len(wanted)} windows")
+    failed = repair_tail(failed_path)
+    if len(records) + len(failed) != len(wanted):
+        raise RuntimeError(f"{partial}: {len(records)} records and {len(failed)} failures "
+                           f"for {len(wanted)} windows")
+    if failed:
+        log.warning("%s: %d of %d windows failed (their answers never parsed); listed in %s",
+                    split, len(failed), len(wanted), failed_path)
+        if not records:
+            raise RuntimeError(f"every {split} window failed; first: {failed[0]['error']}")
+    else:
+        failed_path.unlink()
     write_jsonl(final, records)
     partial.unlink()
     return len(records)
@@ -145,26 +195,55 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
     windows, out = Path(windows), Path(out)
     wmeta = store.load_meta(windows)
     task = store.task_from_meta(wmeta)
-    teacher = get_teacher(teacher_name, **(teacher_options or {}))
+    check_replaceable(out)
+    options = dict(teacher_options or {})
+    if teacher_name == "openai":  # paid answers are always kept, beside OUT by default
+        options.setdefault("cache_path", str(out.with_name(f"{out.name}.answers.jsonl")))
+    keep = {OUTPUT_MARKER, FEATURES_DIR}
+    cache = options.get("cache_path")
+    if cache and Path(cache).resolve().parent == out.resolve():
+        keep.add(Path(cache).name)
+        _mark(out)  # before the teacher creates its cache file inside OUT
+    teacher = get_teacher(teacher_name, **options)
     request = {"windows": str(windows.resolve()), "windows_fingerprint":
                windows_fingerprint(windows), "teacher": teacher.name,
-               "teacher_version": teacher.version, "cot": cot, "limit": limit,
-               "splits": list(splits)}
+               "teacher_version": teacher.version, "teacher_options": _recorded(options),
+               "cot": cot, "limit": limit, "splits": list(splits)}
     meta_path = out / "meta.json"
     if meta_path.exists() and json.loads(meta_path.read_text()).get("request") == request:
         return json.loads(meta_path.read_text())
-    _prepare_out(out, request, force)
+    _prepare_out(out, request, force, keep)
     t0 = time.perf_counter()
     counts = {s: _build_split(windows=windows, out=out, split=s, task=task, teacher=teacher,
                               cot=cot, limit=limit, batch=batch, progress=progress)
               for s in splits}
+    failed = {s: len(read_jsonl(out / f"{s}.failed.jsonl")) for s in splits
+              if (out / f"{s}.failed.jsonl").exists()}
     meta = {"name": dataset_name(task.name), "task": task.name, "request": request,
-            "counts": counts, "seconds": round(time.perf_counter() - t0, 2),
+            "counts": counts, "failed": failed, "seconds": round(time.perf_counter() - t0, 2),
             "fields": ["id", "index", "split", "recording", "agent_id", "frame", "t0",
                        "label", "prompt", "steps", "annotation", "teacher",
                        "teacher_version", "cot"]}
     write_json(meta_path, meta)
     return meta
+
+
+SECRET_OPTIONS = ("api_key",)  # never written to disk
+
+
+def _recorded(options: dict) -> dict:
+    """Teacher options as recorded in build.json: secrets left out, non-JSON values
+    (e.g. the local teacher's generate callable) by type name."""
+    out = {}
+    for k, v in sorted(options.items()):
+        if k in SECRET_OPTIONS:
+            continue
+        try:
+            json.dumps(v)
+            out[k] = v
+        except TypeError:
+            out[k] = f"<{type(v).__name__} {getattr(v, '__qualname__', '')}>".replace(" >", ">")
+    return out
 
 
 def main(argv=None) -> None:

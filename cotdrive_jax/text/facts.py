@@ -158,7 +158,17 @@ def facts_from_split(arrays: Mapping[str, np.ndarray], task: TaskSpec,
                      indices: Sequence[int] | np.ndarray) -> list[SceneFacts]:
     """Facts of windows `indices` of a split (dict of arrays with the windows axis)."""
     keys = [k for k in window_schema(task) if k in arrays]
-    return [scene_facts({k: arrays[k][int(i)] for k in keys}, task) for i in indices]
+    out = []
+    for i in indices:
+        try:
+            out.append(scene_facts({k: arrays[k][int(i)] for k in keys}, task))
+        except ValueError as e:
+            where = f"window {int(i)}"
+            if all(k in arrays for k in ("recording", "agent_id", "frame")):
+                where += (f" (recording {int(arrays['recording'][i])}, agent "
+                          f"{int(arrays['agent_id'][i])}, frame {int(arrays['frame'][i])})")
+            raise ValueError(f"{where}: {e}") from e
+    return out
 
 
 def scene_facts(window: Mapping[str, np.ndarray], task: TaskSpec) -> SceneFacts:
@@ -392,6 +402,13 @@ def _neighbour_facts(slot, h, valid, lane_valid, type_name, size, target: Target
         follower_speed = target.speed if relation == "ahead" else max(vy, 0.0)
         if follower_speed > STATIONARY_MPS:
             thw = gap / follower_speed
+    elif cut_in:
+        # Alongside with bumpers overlapping: the conflict is sideways, so the time is the
+        # one until the lateral clearance between the two bodies closes.
+        clearance = max(abs(x) - (width + target.width) / 2, 0.0)
+        lateral_closing = -side * (vx - target.vx)
+        if lateral_closing > 0.1 and clearance / lateral_closing <= TTC_MAX_S:
+            ttc = clearance / lateral_closing
     elif not highway:  # crossing or oncoming paths: time to a close approach
         ttc = _crossing_ttc(x, y, vx - target.vx, vy - target.vy, width, length, target)
     return NeighbourFacts(

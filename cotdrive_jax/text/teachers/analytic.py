@@ -26,6 +26,7 @@ SUMO highway and urban windows (agreement.py measures the test splits).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from collections.abc import Iterator, Sequence
 
@@ -833,7 +834,9 @@ class AnalyticTeacher:
 
     def __init__(self, params: AnalyticParams | None = None):
         self.params = params or AnalyticParams()
-        self.version = f"analytic-{VERSION}+{prompts().version}"
+        # The parameters are part of the version: other options, other annotations.
+        digest = hashlib.sha256(repr(dataclasses.asdict(self.params)).encode()).hexdigest()
+        self.version = f"analytic-{VERSION}+{prompts().version}+params:{digest[:8]}"
 
     def annotate(self, facts: SceneFacts, *, cot: bool = True) -> DialogueResult:
         r = reason(facts, self.params) if cot else reason_direct(facts, self.params)

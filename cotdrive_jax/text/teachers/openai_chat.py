@@ -123,6 +123,9 @@ def resolve_config(*, base_url: str | None = None, model: str | None = None,
     return config
 
 
+RETRY_AFTER_CAP = 4.0  # a server's Retry-After is obeyed up to this many max_backoff_s
+
+
 def _retry_after_s(headers: Mapping[str, str] | None) -> float | None:
     """Seconds the server asks us to wait: retry-after-ms, or Retry-After as seconds or
     an HTTP date; None when absent or unreadable."""
@@ -273,7 +276,8 @@ class OpenAIChatBackend:
         """Exponential backoff with 'equal jitter' (half fixed, half random: spreads the
         threads that failed together), unless the server said how long to wait."""
         if last is not None and last.wait_s is not None:
-            return last.wait_s
+            # Honoured, but bounded: a Retry-After of an hour would stall the whole run.
+            return min(last.wait_s, RETRY_AFTER_CAP * self.config.max_backoff_s)
         cap = min(self.config.max_backoff_s, self.config.backoff_s * 2.0 ** retry)
         with self._rng_lock:
             return cap / 2.0 + self._rng.uniform(0.0, cap / 2.0)
