@@ -15,7 +15,7 @@ from cotdrive_jax.text import dialogue
 from cotdrive_jax.text import driver_models as dm
 from cotdrive_jax.text.agreement import agreement
 from cotdrive_jax.text.agreement import main as agreement_main
-from cotdrive_jax.text.facts import scene_facts
+from cotdrive_jax.text.facts import describe, scene_facts
 from cotdrive_jax.text.teachers import Teacher, get_teacher
 from cotdrive_jax.text.teachers.analytic import AnalyticTeacher, answers, reason
 from tests import text_scenes as ts
@@ -251,3 +251,15 @@ def test_worked_examples_are_the_teachers_own_answers():
     replies = answers(facts, reason(facts))
     for step, spec in dialogue.prompts().steps.items():
         assert spec.example_answer == replies[step], step
+
+
+def test_worked_examples_show_the_facts_as_the_prompts_render_them():
+    import string
+    import tomllib
+
+    blocks = describe(scene_facts(ts.worked_example(HIGHWAY), HIGHWAY))
+    for path in sorted(dialogue.PROMPTS_DIR.glob("*.toml")):
+        spec = tomllib.loads(path.read_text())
+        if "example_facts" in spec:
+            rendered = string.Template(spec["facts"]).safe_substitute(blocks).strip()
+            assert spec["example_facts"].strip() == rendered, path.name

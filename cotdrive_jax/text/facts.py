@@ -385,7 +385,10 @@ def _neighbour_facts(slot, h, valid, lane_valid, type_name, size, target: Target
     else:
         relation = "ahead" if y > 0 else "behind"
     vx, vy = kin["vx"], kin["vy"]
-    rel_speed = vy - target.speed
+    # Relative speed from both agents' speeds at t0 (the position-difference vy lags by
+    # about half the velocity window: it would bias TTC for a braking leader).
+    rel_speed = (speed * math.cos(_wrap(h[last, _HEAD]))
+                 - target.speed * math.cos(math.radians(target.heading_deg)))
     closing = {"ahead": -rel_speed, "behind": rel_speed}.get(relation, 0.0)
     side = 1.0 if x > 0 else -1.0 if x < 0 else 0.0
     drift = -side * vx  # its own lateral speed toward the target's lane (not relative)

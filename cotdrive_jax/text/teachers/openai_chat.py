@@ -123,7 +123,8 @@ def resolve_config(*, base_url: str | None = None, model: str | None = None,
     return config
 
 
-RETRY_AFTER_CAP = 4.0  # a server's Retry-After is obeyed up to this many max_backoff_s
+RETRY_AFTER_CAP = 4.0  # a server's Retry-After is obeyed up to this many max_backoff_s,
+RETRY_AFTER_MAX_S = 120.0  # or this many seconds, whichever is longer
 
 
 def _retry_after_s(headers: Mapping[str, str] | None) -> float | None:
@@ -277,7 +278,8 @@ class OpenAIChatBackend:
         threads that failed together), unless the server said how long to wait."""
         if last is not None and last.wait_s is not None:
             # Honoured, but bounded: a Retry-After of an hour would stall the whole run.
-            return min(last.wait_s, RETRY_AFTER_CAP * self.config.max_backoff_s)
+            bound = max(RETRY_AFTER_MAX_S, RETRY_AFTER_CAP * self.config.max_backoff_s)
+            return min(last.wait_s, bound)
         cap = min(self.config.max_backoff_s, self.config.backoff_s * 2.0 ** retry)
         with self._rng_lock:
             return cap / 2.0 + self._rng.uniform(0.0, cap / 2.0)
