@@ -370,8 +370,8 @@ def _neighbour_facts(slot, h, valid, lane_valid, type_name, size, target: Target
     speed = float(h[last, _SPEED])
     heading_deg = math.degrees(_wrap(h[last, _HEAD]))
     length, width = _size(type_name, size)
-    direction = _direction(heading_deg if not highway else heading_deg - target.heading_deg,
-                           speed)
+    relative_deg = math.degrees(_wrap(math.radians(heading_deg - target.heading_deg)))
+    direction = _direction(heading_deg if not highway else relative_deg, speed)
     vehicle_like = type_name != "pedestrian"
     if lane_known and lane_valid[last]:
         lane_delta: int | None = int(round(h[last, _LANE]))

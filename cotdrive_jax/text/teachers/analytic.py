@@ -50,7 +50,7 @@ from cotdrive_jax.text.facts import (
     traffic_level,
 )
 
-VERSION = "2"  # bump when the reasoning or its wording changes (part of teacher.version)
+VERSION = "3"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
 MAX_LISTED = 6  # agents named in an answer's lists (most urgent first); the rest counted
 
@@ -340,7 +340,7 @@ def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reas
     ratio = _speed_ratio(mean_future, t.speed_mean)
     longitudinal = _classify_ratio(ratio)
 
-    future = _future(facts, lateral, dist, dt, steps, p)
+    future = _future(facts, lateral, dist, dt, steps, p, turn_deg)
     urg, scene_u, min_ttc, min_thw, risk = _risk(facts)
     return Reasoning(
         desired_speed=v0, leader=leader, accel_idm=a_idm, options=options, conflict=conflict,
@@ -367,7 +367,7 @@ def reason_direct(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) 
     leader = _nearest(facts.neighbours, lane=0, ahead=True) if highway else None
     a0 = float(np.clip(t.accel_mean, -8.0, 4.0))
     speeds = np.maximum(t.speed + a0 * times, 0.0)
-    dist = np.cumsum(speeds * dt)
+    dist = np.cumsum(0.5 * (np.concatenate([[t.speed], speeds[:-1]]) + speeds) * dt)
     turn_deg = 0.0
     if highway:
         lateral, why = "keep", "none"
@@ -442,8 +442,8 @@ def _highway_lateral(facts: SceneFacts, options, p: AnalyticParams) -> tuple[str
     return "keep", "none"
 
 
-def _future(facts: SceneFacts, lateral: str, dist, dt, steps,
-            p: AnalyticParams) -> tuple[tuple[int, float, float], ...]:
+def _future(facts: SceneFacts, lateral: str, dist, dt, steps, p: AnalyticParams,
+            turn_deg: float = 0.0) -> tuple[tuple[int, float, float], ...]:
     t = facts.target
     times = (np.arange(steps) + 1) * dt
     if facts.road == "highway":
@@ -462,8 +462,11 @@ def _future(facts: SceneFacts, lateral: str, dist, dt, steps,
             x = t.vx * p.drift_tau_s * (1.0 - np.exp(-times / p.drift_tau_s))
         y = np.asarray(dist)
     else:
-        x, y = dm.along_turn(dist, yaw_rate=math.radians(t.yaw_rate_deg_s),
-                             yaw_tau_s=p.turn_tau_s, dt=dt)
+        # The path turns by the predicted heading change (the one the maneuver is read
+        # from), with the fading rate profile of along_turn: Future and Maneuver agree.
+        tau, horizon = p.turn_tau_s, steps * dt
+        yaw = math.radians(turn_deg) / (tau * (1.0 - math.exp(-horizon / tau)))
+        x, y = dm.along_turn(dist, yaw_rate=yaw, yaw_tau_s=tau, dt=dt)
     out = []
     for h in facts.horizons_s:
         i = int(round(h / dt)) - 1
