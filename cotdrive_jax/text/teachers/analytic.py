@@ -384,9 +384,7 @@ def reason_direct(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) 
             lateral, why = ("left" if turn_deg > 0 else "right"), "turn"
         x, y = dm.along_turn(dist, yaw_rate=math.radians(t.yaw_rate_deg_s),
                              yaw_tau_s=math.inf, dt=dt)
-    future = tuple((int(h), round(float(x[int(round(h / dt)) - 1]), 1) + 0.0,
-                    round(float(y[int(round(h / dt)) - 1]), 1) + 0.0)
-                   for h in facts.horizons_s)
+    future = _at_horizons(facts, x, y, dt)
     ratio = _speed_ratio(float(np.mean(speeds)), t.speed_mean)
     ttcs = [(n.slot, n.ttc) for n in facts.neighbours if n.ttc is not None]
     min_ttc = min(ttcs, key=lambda s: (s[1], s[0])) if ttcs else None
@@ -467,6 +465,11 @@ def _future(facts: SceneFacts, lateral: str, dist, dt, steps, p: AnalyticParams,
         tau, horizon = p.turn_tau_s, steps * dt
         yaw = math.radians(turn_deg) / (tau * (1.0 - math.exp(-horizon / tau)))
         x, y = dm.along_turn(dist, yaw_rate=yaw, yaw_tau_s=tau, dt=dt)
+    return _at_horizons(facts, x, y, dt)
+
+
+def _at_horizons(facts: SceneFacts, x, y, dt: float) -> tuple[tuple[int, float, float], ...]:
+    """(s, x, y) of a path sampled at t = dt, 2 dt, ... at the task's horizons (0.1 m)."""
     out = []
     for h in facts.horizons_s:
         i = int(round(h / dt)) - 1
