@@ -38,6 +38,13 @@ def atomic_path(path: str | os.PathLike):
 OUTPUT_MARKER = ".cotdrive-output"
 
 
+def mark_output(path: str | os.PathLike) -> None:
+    """Create directory `path` (if needed) and mark it as this package's output."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
+
+
 def check_replaceable(path: str | os.PathLike) -> None:
     """Raise unless `path` is absent, empty, or an output this package wrote."""
     path = Path(path)
@@ -67,7 +74,7 @@ def atomic_dir(path: str | os.PathLike, *, overwrite: bool = True):
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
-        (tmp / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
+        mark_output(tmp)
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
         if path.exists():
             check_replaceable(path)  # again: it may have changed while we worked

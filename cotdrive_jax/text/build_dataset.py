@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
-from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, write_json
+from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, mark_output, write_json
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.agreement import spread_indices
 from cotdrive_jax.text.facts import facts_from_split
@@ -115,13 +115,8 @@ def _prepare_out(out: Path, request: dict, force: bool, keep: set[str]) -> None:
         for stale in [*out.glob(f"{FEATURES_DIR}/*/*.npy"),
                       *out.glob(f"{FEATURES_DIR}/*/features.json")]:
             stale.unlink()
-    _mark(out)
+    mark_output(out)
     write_json(build, request)
-
-
-def _mark(out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / OUTPUT_MARKER).write_text("written by cotdrive_jax; safe to replace\n")
 
 
 def _annotate_chunk(teacher, facts: list, *, cot: bool) -> tuple[dict, dict]:
@@ -203,7 +198,7 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
     cache = options.get("cache_path")
     if cache and Path(cache).resolve().parent == out.resolve():
         keep.add(Path(cache).name)
-        _mark(out)  # before the teacher creates its cache file inside OUT
+        mark_output(out)  # before the teacher creates its cache file inside OUT
     teacher = get_teacher(teacher_name, **options)
     request = {"windows": str(windows.resolve()), "windows_fingerprint":
                windows_fingerprint(windows), "teacher": teacher.name,
