@@ -1,0 +1,163 @@
+"""Deep ensemble of maneuver classifiers (DESIGN.md 4) and its aggregation.
+
+Three architectures read F_c (B, H, hidden) and give lateral and longitudinal logits:
+- MS-LSTM: one LSTM per temporal stride s in `mslstm_scales` over the steps
+  H-1, H-1-s, ... (t0 always included); last hidden states concatenated -> MLP.
+- TCN: stacked residual dilated causal 1-D convolutions (kernel `tcn_kernel`, dilations
+  `tcn_dilations`); the t0 output -> MLP.
+- Attention: learned step embedding + one post-LN layer of `cls_heads`-head
+  self-attention over the H steps (missing steps masked); masked mean -> MLP.
+The K members of one architecture are ONE module whose parameters carry a leading
+member axis: built by `nnx.vmap` over the constructor with split rngs (so they start
+different) and called by `nnx.vmap(in_axes=(0, None, None))`; no Python loop over members.
+
+Aggregation (per factor, lateral and longitudinal): P_bar = mean_q P_q and
+    H_bar = -(1/Q) sum_q sum_c P_bar(c) log P_q(c)
+summed over the two factors. With joint modes m = (lat, lon), P(m) = P_lat * P_lon for the
+members and P_bar(m) = P_bar_lat * P_bar_lon (the contract's mode_log_prob), this sum is
+exactly DESIGN.md's H_bar over joint modes, since log P_q(m) splits into the two factors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from cotdrive_jax.model.config import parse_ensemble
+from cotdrive_jax.model.layers import (
+    LSTM,
+    MLP,
+    Dense,
+    TransformerLayer,
+    fan_in_uniform,
+    mm,
+    uniform_init,
+)
+
+
+class MSLSTM(nnx.Module):
+    def __init__(self, cfg, *, dtype, rngs: nnx.Rngs):
+        c = cfg.cls_hidden
+        self.scales = tuple(int(s) for s in cfg.mslstm_scales)
+        self.lstms = nnx.List([LSTM(cfg.hidden, c, dtype=dtype, rngs=rngs)
+                               for _ in self.scales])
+        self.head = MLP((c * len(self.scales), c, cfg.num_lat + cfg.num_lon), dtype=dtype,
+                        rngs=rngs)
+
+    def __call__(self, x, valid):
+        h = x.shape[1]
+        last = []
+        for s, lstm in zip(self.scales, self.lstms, strict=True):
+            idx = list(range(h - 1, -1, -s))[::-1]  # static strided steps ending at t0
+            last.append(lstm(x[:, jnp.asarray(idx)])[1])
+        return self.head(jnp.concatenate(last, -1))
+
+
+class TCN(nnx.Module):
+    def __init__(self, cfg, *, dtype, rngs: nnx.Rngs):
+        c, k = cfg.cls_hidden, cfg.tcn_kernel
+        self.kernel_size = k
+        self.dilations = tuple(int(d) for d in cfg.tcn_dilations)
+        self.inp = Dense(cfg.hidden, c, dtype=dtype, rngs=rngs)
+        self.conv_w = nnx.List([nnx.Param(fan_in_uniform(rngs.params(), (k, c, c)))
+                                for _ in self.dilations])
+        self.conv_b = nnx.List([nnx.Param(jnp.zeros((c,), jnp.float32))
+                                for _ in self.dilations])
+        self.head = MLP((c, c, cfg.num_lat + cfg.num_lon), dtype=dtype, rngs=rngs)
+        self.dtype = jnp.dtype(dtype)
+
+    def __call__(self, x, valid):
+        y = jax.nn.elu(self.inp(x))  # (B, H, c)
+        h = y.shape[1]
+        for d, w, bias in zip(self.dilations, self.conv_w, self.conv_b, strict=True):
+            w = w[...]
+            pad = jnp.pad(y, ((0, 0), ((self.kernel_size - 1) * d, 0), (0, 0)))
+            # Causal: output t sees inputs t - j*d, j = 0..k-1 (tap j reads the shifted copy).
+            z = sum(mm(pad[:, (self.kernel_size - 1 - j) * d:(self.kernel_size - 1 - j) * d + h],
+                       w[j], self.dtype) for j in range(self.kernel_size))
+            y = y + jax.nn.elu(z + bias[...])
+        return self.head(y[:, -1])
+
+
+class AttnClassifier(nnx.Module):
+    def __init__(self, cfg, *, dtype, rngs: nnx.Rngs):
+        c = cfg.cls_hidden
+        self.inp = Dense(cfg.hidden, c, dtype=dtype, rngs=rngs)
+        self.pos = nnx.Param(uniform_init(0.1)(rngs.params(), (cfg.hist_steps, c)))
+        self.layer = TransformerLayer(c, cfg.cls_heads, 2 * c, dtype=dtype, rngs=rngs)
+        self.head = MLP((c, c, cfg.num_lat + cfg.num_lon), dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, valid):
+        y = self.layer(self.inp(x) + self.pos[...][None], valid)
+        w = valid.astype(jnp.float32)[..., None]
+        pooled = (y * w).sum(1) / jnp.maximum(w.sum(1), 1.0)
+        return self.head(pooled)
+
+
+CLASSIFIERS = {"mslstm": MSLSTM, "tcn": TCN, "attn": AttnClassifier}
+
+
+def _vmapped_members(cls, n: int, cfg, dtype, rngs: nnx.Rngs):
+    @nnx.split_rngs(splits=n)
+    @nnx.vmap(in_axes=(0,), out_axes=0)
+    def create(r):
+        return cls(cfg, dtype=dtype, rngs=r)
+
+    return create(rngs)
+
+
+@nnx.vmap(in_axes=(0, None, None), out_axes=0)
+def _run_members(members, x, valid):
+    return members(x, valid)
+
+
+class ManeuverEnsemble(nnx.Module):
+    """Members of `cfg.ensemble`, ordered as config.ARCHS; logits (Q, B, num_lat + num_lon)."""
+
+    def __init__(self, cfg, *, dtype, rngs: nnx.Rngs):
+        self.counts = parse_ensemble(cfg.ensemble)
+        for arch, n in self.counts.items():
+            setattr(self, arch, _vmapped_members(CLASSIFIERS[arch], n, cfg, dtype, rngs))
+
+    def __call__(self, x, valid):
+        outs = [_run_members(getattr(self, arch), x, valid) for arch in self.counts]
+        return jnp.concatenate(outs, 0)
+
+
+class MLPClassifier(nnx.Module):
+    """decoder="mlp": one plain MLP over the flattened F_c (a single member)."""
+
+    def __init__(self, cfg, *, dtype, rngs: nnx.Rngs):
+        self.mlp = MLP((cfg.hist_steps * cfg.hidden, cfg.cls_hidden,
+                        cfg.num_lat + cfg.num_lon), dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, valid):
+        return self.mlp(x.reshape(x.shape[0], -1))[None]
+
+
+def aggregate(logits, num_lat: int, num_lon: int) -> dict:
+    """Member logits (Q, B, num_lat + num_lon) -> the contract's probability outputs."""
+    q, b = logits.shape[:2]
+    if q == 0:
+        return {
+            "member_lat_log_prob": jnp.zeros((0, b, num_lat), jnp.float32),
+            "member_lon_log_prob": jnp.zeros((0, b, num_lon), jnp.float32),
+            "lat_log_prob": jnp.full((b, num_lat), -math.log(num_lat), jnp.float32),
+            "lon_log_prob": jnp.full((b, num_lon), -math.log(num_lon), jnp.float32),
+            "mode_log_prob": jnp.zeros((b, 1), jnp.float32),
+            "entropy": jnp.zeros((b,), jnp.float32),
+        }
+    logits = logits.astype(jnp.float32)
+    lat_q = jax.nn.log_softmax(logits[..., :num_lat], -1)
+    lon_q = jax.nn.log_softmax(logits[..., num_lat:], -1)
+    lat = jax.nn.logsumexp(lat_q, 0) - math.log(q)  # log mean_q P_q
+    lon = jax.nn.logsumexp(lon_q, 0) - math.log(q)
+    entropy = -(jnp.exp(lat)[None] * lat_q).sum(-1).mean(0) \
+        - (jnp.exp(lon)[None] * lon_q).sum(-1).mean(0)
+    mode = (lat[:, :, None] + lon[:, None, :]).reshape(b, num_lat * num_lon)
+    return {"member_lat_log_prob": lat_q, "member_lon_log_prob": lon_q,
+            "lat_log_prob": lat, "lon_log_prob": lon, "mode_log_prob": mode,
+            "entropy": entropy}
