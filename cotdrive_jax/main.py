@@ -9,10 +9,12 @@
 5. text-encoder features of those annotations      -> WORKDIR/text/highway/features/
 6. the no-CoT ablation on test windows and its
    BERTScore against the CoT annotations            -> WORKDIR/text/bertscore_nocot_vs_cot.json
+7. train the forecaster, configs/sumo_highway.py    -> WORKDIR/train/
+8. test table vs constant velocity, figures         -> WORKDIR/train/eval/
 
 Each stage is skipped when its output is complete and was made with the same arguments,
-so an interrupted run resumes where it stopped. Later stages (student LM, training,
-evaluation) join this job as they land.
+so an interrupted run resumes where it stopped (training resumes from its newest
+checkpoint). The student LM joins this job with issue 5.
 """
 
 from __future__ import annotations
@@ -20,12 +22,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
 log = logging.getLogger("cotdrive_jax.main")
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def simulate_stage(workdir: Path, *, minutes: float, seed: int, lanes: int) -> Path:
@@ -117,6 +121,66 @@ def bertscore_stage(workdir: Path, cot: Path, nocot: Path) -> dict:
     return result
 
 
+def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
+                overrides: list[str]) -> tuple[Path, dict]:
+    """Train the forecaster on the job's windows and Highway-Text features."""
+    from cotdrive_jax import train
+
+    cfg = train.load_config(config)
+    cfg.data.windows, cfg.data.text = str(windows), str(text)
+    for item in overrides:
+        set_override(cfg, item)
+    out = workdir / "train"
+    done = out / "summary.json"
+    if done.exists():
+        if json.loads(done.read_text()).get("request") == _request(cfg):
+            log.info("train: %s is complete, skipping training", out)
+            return out, json.loads(done.read_text())
+        # A finished run of another config: this is the job's own folder, start afresh
+        # (a killed run has no summary.json and resumes from its checkpoints instead).
+        log.info("train: %s was trained with another config; training again", out)
+        shutil.rmtree(out)
+    summary = train.train_and_evaluate(cfg, out)
+    summary["request"] = _request(cfg)
+    from cotdrive_jax.io_utils import write_json
+
+    write_json(done, summary)
+    return out, summary
+
+
+def set_override(cfg, item: str) -> None:
+    """`"train.epochs=2"`: set a config field, converted to the type of its default."""
+    key, sep, value = item.partition("=")
+    if not sep:
+        raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+    *path, leaf = key.strip().split(".")
+    node = cfg
+    for part in path:
+        node = node[part]
+    if leaf not in node:
+        raise KeyError(f"--set {item!r}: the config has no field {key!r}")
+    old = node[leaf]
+    if isinstance(old, bool):
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"--set {item!r}: {key} is a bool (true/false)")
+        new = value.lower() in ("true", "1")
+    elif isinstance(old, int | float | str):
+        new = type(old)(value)
+    else:
+        raise ValueError(f"--set {item!r}: {key} is a {type(old).__name__}; set its fields")
+    node[leaf] = new
+
+
+def _request(cfg) -> dict:
+    return json.loads(cfg.to_json_best_effort())
+
+
+def evaluate_stage(train_dir: Path) -> dict:
+    from cotdrive_jax.evaluate import evaluate
+
+    return evaluate(train_dir, "test")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/sumo_highway")
@@ -128,6 +192,10 @@ def main(argv=None) -> None:
     p.add_argument("--ablation-windows", type=int, default=300,
                    help="test windows annotated without CoT for the BERTScore comparison")
     p.add_argument("--encoder-dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    p.add_argument("--config", default=str(CONFIGS / "sumo_highway.py"),
+                   help="forecaster config file[:args] (default configs/sumo_highway.py)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. --set train.epochs=1 (repeatable)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     workdir = Path(args.workdir)
@@ -140,9 +208,13 @@ def main(argv=None) -> None:
     nocot = text_stage(workdir, windows, cot=False, limit=args.ablation_windows,
                        splits=("test",))
     score = bertscore_stage(workdir, text, nocot)
+    train_dir, _ = train_stage(workdir, windows, text, config=args.config, overrides=args.set)
+    report = evaluate_stage(train_dir)
     print(f"done in {time.perf_counter() - t0:.0f} s: scenes {scenes}, windows and TFDS "
           f"build {windows}, picture {png}, Highway-Text and features {text}, no-CoT "
-          f"BERTScore F1 {score['f1']:.4f} vs CoT")
+          f"BERTScore F1 {score['f1']:.4f} vs CoT; forecaster {train_dir}, test table "
+          f"{train_dir / 'eval' / 'test.json'}:")
+    print(report["table"])
 
 
 if __name__ == "__main__":

@@ -17,7 +17,10 @@ from cotdrive_jax.text.jsonl import read_jsonl
 
 pytestmark = pytest.mark.slow
 # Few annotated windows: the text stages are tested in full elsewhere.
-ARGS = ["--minutes", "1.5", "--seed", "3", "--text-limit", "10", "--ablation-windows", "6"]
+# The tiny forecaster config, a few steps: training is tested in full in test_train*.py.
+ARGS = ["--minutes", "1.5", "--seed", "3", "--text-limit", "10", "--ablation-windows", "6",
+        "--config", f"{main_job.CONFIGS / 'sumo_highway.py'}:tiny", "--set", "train.epochs=1",
+        "--set", "train.max_steps=6"]
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +65,10 @@ def test_lateral_labels_agree_with_geometry(workdir):
 
 def test_rerun_is_a_no_op_and_loader_works(workdir):
     before = (workdir / "windows" / "meta.json").stat().st_mtime_ns
+    trained = (workdir / "train" / "summary.json").stat().st_mtime_ns
     main_job.main(ARGS + ["--workdir", str(workdir)])
     assert (workdir / "windows" / "meta.json").stat().st_mtime_ns == before
+    assert (workdir / "train" / "summary.json").stat().st_mtime_ns == trained
     sim = json.loads((workdir / "scenes" / "simulation.json").read_text())
     assert sim["params"]["seed"] == 3
     loader = pipeline.make_loader(pipeline.ArraySource.from_dir(workdir / "windows", "train"),
@@ -86,3 +91,28 @@ def test_text_stages(workdir):
     assert np.isfinite(features[rows]).all()
     score = json.loads((workdir / "text" / "bertscore_nocot_vs_cot.json").read_text())
     assert 0 < score["pairs"] <= 6 and 0.3 < score["f1"] <= 1.0
+
+
+def test_forecaster_trained_and_evaluated(workdir):
+    summary = json.loads((workdir / "train" / "summary.json").read_text())
+    assert summary["request"]["model"]["hidden"] == 16  # the :tiny config
+    report = json.loads((workdir / "train" / "eval" / "test.json").read_text())
+    assert report["windows"] == store.split_len(workdir / "windows", "test")
+    for name in ("model", "constant_velocity"):
+        assert all(np.isfinite(report[name][f"rmse_{h}s"]) for h in range(1, 6))
+    assert "constant velocity" in report["table"]
+    assert report["figures"] and all(p.endswith(".png") for p in report["figures"])
+
+
+def test_set_override_types():
+    from cotdrive_jax.train import load_config
+
+    cfg = load_config(main_job.CONFIGS / "sumo_highway.py")
+    main_job.set_override(cfg, "train.epochs=3")
+    main_job.set_override(cfg, "model.use_language=false")
+    main_job.set_override(cfg, "train.lr=0.01")
+    assert (cfg.train.epochs, cfg.model.use_language, cfg.train.lr) == (3, False, 0.01)
+    with pytest.raises(KeyError, match="no field 'train.epoch'"):
+        main_job.set_override(cfg, "train.epoch=3")
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        main_job.set_override(cfg, "train.epochs")

@@ -1,0 +1,40 @@
+"""ApolloScape trajectory on the urban task (2 Hz, 3 s -> 3 s; WSADE / WSFDE).
+
+    python -m cotdrive_jax.train --config configs/apolloscape.py --workdir runs/apolloscape/train
+    python -m cotdrive_jax.train --config configs/apolloscape.py:tiny --workdir /tmp/tiny
+
+Needs the ApolloScape prediction txt files (not shipped); prepare windows and Urban-Text first.
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+
+def _common():
+    name = "cotdrive_configs_common"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("common.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+PREPARE = "\n".join([
+    "python -m cotdrive_jax.data.prepare --source apolloscape --path"
+    " /path/to/apolloscape/prediction_train --task urban --out"
+    " runs/apolloscape/windows",
+    "python -m cotdrive_jax.text.build_dataset --windows runs/apolloscape/windows"
+    " --teacher analytic --out runs/apolloscape/text/urban --features",
+])
+
+
+def get_config(arg=None):
+    c = _common().base_config(name="apolloscape", task="urban", windows="runs/apolloscape/windows",
+                              text="runs/apolloscape/text/urban", prepare=PREPARE, arg=arg)
+    return c
+
+
+def sweep(add):
+    _common().sweep_ensembles_and_ablations(add)

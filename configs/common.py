@@ -1,0 +1,193 @@
+"""Shared pieces of the training configs (big_vision style).
+
+Every config file defines `get_config(arg=None) -> ml_collections.ConfigDict` and
+`sweep(add)`. `arg` is the text after the colon of `--config configs/highd.py:ARG`: a
+comma-separated list of `key=value` pairs and bare words (a bare word is `word=True`),
+parsed by `parse_arg` against typed defaults, e.g.
+
+    --config configs/highd.py:tiny                  # the small variant (tests, smoke runs)
+    --config configs/highd.py:tiny,ensemble=3x3     # plus a model override
+    --config configs/highd.py --config.train.epochs=2   # any field from the command line
+
+`base_config` builds the fields every dataset shares (paper defaults: Adam, cosine
+annealing with warm restarts from 1e-3 to 1e-5, 16 epochs, batch 64, alpha 0.5, gradient
+clipping); each dataset file sets its folders, its task family and what to prepare.
+`config.model` is `cotdrive_jax.model.model_config()`; train.py fills its data-dependent
+fields (hist_steps, fut_steps, num_agents, text_dim) from the prepared windows' task and
+the text features, so one config serves any prepared folder of its task family.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+# `arg` words every config understands (values are typed by these defaults).
+ARG_DEFAULTS = {
+    "tiny": False,  # small model, few steps: tests and smoke runs
+    "ensemble": "",  # model.ensemble override: 0, 1, 2, 3, 3x2, 3x3
+    "bf16": False,  # model.dtype = bfloat16
+    "epochs": 0,  # train.epochs override (0: the config's own)
+}
+
+ENSEMBLES = ("0", "1", "2", "3", "3x2", "3x3")
+
+
+def parse_arg(arg: str | None, *, lazy: bool = False, **spec) -> ml_collections.ConfigDict:
+    """`"tiny,ensemble=3x3"` -> ConfigDict(tiny=True, ensemble="3x3", ...).
+
+    `spec` gives every known key with a default whose type converts the value (bools accept
+    1/0/true/false/yes/no). An unknown key is an error unless `lazy`, in which case its type
+    is guessed (int, float, else str).
+    """
+    res = ml_collections.ConfigDict(dict(spec))
+    if not arg:
+        return res
+    for part in arg.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        key, eq, value = part.partition("=")
+        key = key.strip()
+        if key not in spec:
+            if not lazy:
+                raise ValueError(f"config arg {key!r} unknown; known: {sorted(spec)}")
+            res[key] = _guess(value) if eq else True
+            continue
+        default = spec[key]
+        if not eq:
+            if not isinstance(default, bool):
+                raise ValueError(f"config arg {key!r} needs a value ({key}=...)")
+            res[key] = True
+        else:
+            res[key] = _convert(key, value.strip(), default)
+    return res
+
+
+def _convert(key: str, value: str, default):
+    if isinstance(default, bool):
+        low = value.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"config arg {key}={value!r}: not a boolean")
+    try:
+        return type(default)(value)
+    except ValueError as e:
+        raise ValueError(f"config arg {key}={value!r}: expected {type(default).__name__}") from e
+
+
+def _guess(value: str):
+    for t in (int, float):
+        try:
+            return t(value)
+        except ValueError:
+            pass
+    return value
+
+
+def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
+                arg: str | None = None) -> ml_collections.ConfigDict:
+    """The fields every dataset's config shares. `task` is "highway" or "urban"."""
+    from cotdrive_jax.model import model_config
+
+    a = parse_arg(arg, **ARG_DEFAULTS)
+    c = ml_collections.ConfigDict()
+    c.name = name
+    c.task = task  # task family the data must have (checked against the windows' meta)
+    c.seed = 0
+
+    c.data = ml_collections.ConfigDict()
+    c.data.windows = windows  # prepared windows folder (meta.json + windows/*.npz)
+    c.data.text = text  # teacher text dataset folder ({split}.jsonl + features/)
+    c.data.feature_slug = ""  # features/<slug>/; "" = the only one there
+    c.data.prepare = prepare  # how to make the folders above (shown when they are missing)
+    c.data.worker_count = 0  # grain worker processes (0: a prefetch thread)
+    c.data.prefetch = 2
+
+    # Where F_s comes from. "teacher": the teacher's annotations (data.text). Issue 5 adds
+    # "student": the fine-tuned student's annotations of the same windows (student_text).
+    c.language = ml_collections.ConfigDict()
+    c.language.source = "teacher"
+    c.language.student_text = ""  # student annotation dataset folder (source="student")
+
+    c.model = model_config()
+
+    c.train = ml_collections.ConfigDict()
+    c.train.epochs = 16
+    c.train.batch_size = 64  # global: split over every device of every process
+    c.train.steps_per_epoch = 0  # 0: one pass over the training windows
+    c.train.lr = 1e-3  # SGDR peak (Adam)
+    c.train.lr_min = 1e-5  # SGDR floor
+    c.train.restart_epochs = 4  # cosine cycle length; warm restart after each
+    c.train.b1 = 0.9
+    c.train.b2 = 0.999
+    c.train.clip_norm = 10.0  # global gradient-norm clip (CS-LSTM clips at 10)
+    c.train.alpha = 0.5  # stage-2 loss: alpha * trajectory + (1 - alpha) * maneuver
+    c.train.log_every = 50  # steps between train rows in metrics.jsonl / TensorBoard
+    c.train.ckpt_every = 500  # steps between checkpoints (and one at every epoch end)
+    c.train.keep = 3  # checkpoints kept (the best one is kept apart, in best/)
+    c.train.progress = True  # tqdm bar
+    c.train.max_steps = 0  # stop after this many steps in all (0: epochs * steps_per_epoch)
+    c.train.devices = 0  # data-parallel over the first N devices (0: all; single process)
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.batch_size = 256
+    c.eval.val_every = 1  # epochs between validations (and after the last); 0: never
+    c.eval.val_windows = 0  # validate on N val windows spread over the split (0: all)
+    # Best checkpoint by this val metric (lower is better): highway rmse_avg, urban wsade.
+    c.eval.best_metric = "rmse_avg" if task == "highway" else "wsade"
+    c.eval.top_k = 0  # modes for minADE_k / minFDE_k / MR_k (0: every mode)
+    c.eval.figures = 4  # PNGs of predicted modes for this many test windows
+
+    if a.tiny:
+        tiny(c)
+    if a.ensemble:
+        if a.ensemble not in ENSEMBLES:
+            raise ValueError(f"ensemble={a.ensemble!r}; choose one of {ENSEMBLES}")
+        c.model.ensemble = a.ensemble
+    if a.bf16:
+        c.model.dtype = "bfloat16"
+    if a.epochs:
+        c.train.epochs = a.epochs
+    return c
+
+
+def tiny(c: ml_collections.ConfigDict) -> None:
+    """The small variant: a few-second model for tests and smoke runs."""
+    m = c.model
+    m.hidden = 16
+    m.heads = 2
+    m.interaction_layers = 1
+    m.ensemble = "1"
+    m.dec_hidden = 16
+    m.cls_hidden = 8
+    c.train.epochs = 2
+    c.train.batch_size = 8
+    c.train.restart_epochs = 1
+    c.train.log_every = 2
+    c.train.ckpt_every = 4
+    c.train.progress = False
+    c.eval.batch_size = 16
+    c.eval.figures = 2
+
+
+def sweep_ensembles_and_ablations(add) -> None:
+    """Every ensemble setting of the paper's ensemble table, then the component ablations
+    of its component table (each from the default 3x2 ensemble)."""
+    for e in ENSEMBLES:
+        add(**{"model.ensemble": e})
+    add(**{"model.use_language": False})
+    add(**{"model.use_interaction": False})
+    add(**{"model.cross": "mlp"})
+    add(**{"model.decoder": "mlp"})
+
+
+def require_folder(path: str, what: str, prepare: str) -> None:
+    """A clear error naming a missing data folder and how to make it."""
+    from pathlib import Path
+
+    if not Path(path).is_dir():
+        raise FileNotFoundError(f"{what} folder {path!r} not found. Prepare it with:\n"
+                                f"{prepare}\nor point the config at it "
+                                f"(--config.data.windows=... --config.data.text=...)")

@@ -1,0 +1,74 @@
+"""SUMO highway scenes (highD format) on the highway task: the embedded default.
+
+    python -m cotdrive_jax.main --workdir runs/sumo_highway     # makes the data, then trains
+    python -m cotdrive_jax.train --config configs/sumo_highway.py --workdir runs/sumo_highway/train
+    python -m cotdrive_jax.train --config configs/sumo_highway.py:paper --workdir ...  # full size
+
+The default is sized for the main job on a 2-core CPU (training + evaluation within about
+12 minutes; see SIZE below); `:paper` is the paper's setting (hidden 64, 3 interaction
+layers, ensemble 3x2, 16 epochs of every training window).
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+
+def _common():
+    name = "cotdrive_configs_common"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("common.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+PREPARE = "\n".join([
+    "python -m cotdrive_jax.main --workdir runs/sumo_highway",
+    "(or step by step:",
+    "python -m cotdrive_jax.data.simulate highway --minutes 10 --seed 0 --out"
+    " runs/sumo_highway/scenes",
+    "python -m cotdrive_jax.data.prepare --source highd --path"
+    " runs/sumo_highway/scenes --task highway --out runs/sumo_highway/windows",
+    "python -m cotdrive_jax.text.build_dataset --windows runs/sumo_highway/windows"
+    " --teacher analytic --out runs/sumo_highway/text/highway --features)",
+])
+
+
+def get_config(arg=None):
+    common = _common()
+    a = common.parse_arg(arg, lazy=True, paper=False)
+    c = common.base_config(name="sumo_highway", task="highway",
+                           windows="runs/sumo_highway/windows",
+                           text="runs/sumo_highway/text/highway", prepare=PREPARE,
+                           arg=_strip(arg, "paper"))
+    if not a.paper and not a.get("tiny", False):
+        size_for_main_job(c)
+    return c
+
+
+def size_for_main_job(c):
+    """SIZE: the main job's budget on 2 CPU cores (measured numbers in the README)."""
+    m = c.model
+    m.hidden = 32
+    m.heads = 4
+    m.interaction_layers = 1
+    m.ensemble = "3"  # MS-LSTM + TCN + attention, one member each
+    m.dec_hidden = 32  # the per-mode decoder LSTM dominates the step time
+    m.cls_hidden = 16
+    c.train.epochs = 4
+    c.train.restart_epochs = 2
+    c.train.ckpt_every = 1000
+    c.train.log_every = 50
+    c.eval.val_windows = 1024
+
+
+def _strip(arg, word):
+    if not arg:
+        return arg
+    return ",".join(p for p in arg.split(",") if p.strip() != word) or None
+
+
+def sweep(add):
+    _common().sweep_ensembles_and_ablations(add)

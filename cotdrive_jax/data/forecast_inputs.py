@@ -1,0 +1,143 @@
+"""Prepared windows + cached text features -> the forecaster's batches.
+
+    src = forecast_source(windows_dir, text_dir, "train")   # an ArraySource
+    loader = pipeline.make_loader(src, batch_size=64, shuffle=True, seed=0)
+
+A batch holds the window fields the model and the losses read (MODEL_FIELDS, leading
+batch axis) plus
+
+    text_feat (B, D) float32   F_s: the cached max-pooled text-encoder vector of the
+                               window's annotation, zeros where the window has none
+    text_valid (B,) bool       False where the window has no annotation (a NaN row of
+                               the feature table, or a row past its end)
+
+Row i of `<text_dir>/features/<slug>/{split}.npy` belongs to window i of the split
+(`text.features.load_features`); a table shorter than the split (a dataset built with a
+limit) leaves the remaining windows unannotated. Fields the model never reads (ids,
+world-frame origin, float64 times) stay on the host: `batch_fields` picks the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from cotdrive_jax.data import store
+from cotdrive_jax.data import tasks as tasks_lib
+from cotdrive_jax.data.pipeline import ArraySource
+
+log = logging.getLogger(__name__)
+
+# Window fields that travel to the device (model inputs and loss targets).
+MODEL_FIELDS = ("hist", "hist_valid", "lane_valid", "agent_valid", "agent_type",
+                "agent_size", "lane_known", "fut", "fut_valid", "lat", "lon")
+TEXT_FIELDS = ("text_feat", "text_valid")
+
+
+def text_features(text_dir: str | Path, split: str, num_windows: int, *,
+                  slug: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(text_feat (N, D) float32 with zeros where missing, text_valid (N,) bool)."""
+    from cotdrive_jax.text.features import load_features
+
+    try:
+        table = np.asarray(load_features(text_dir, split, slug=slug or None), np.float32)
+    except FileNotFoundError:
+        # A text dataset built for some splits only (build_dataset --split ...): this
+        # split's windows are unannotated. Without any feature table the error stands.
+        if not list((Path(text_dir) / "features").glob("*/*.npy")):
+            raise
+        log.warning("%s: no %s features; its %d windows count as unannotated", text_dir,
+                    split, num_windows)
+        return (np.zeros((num_windows, _feature_dim(text_dir, slug)), np.float32),
+                np.zeros(num_windows, bool))
+    if table.ndim != 2:
+        raise ValueError(f"{text_dir}: {split} features have shape {table.shape}, "
+                         f"expected (windows, dim)")
+    if len(table) > num_windows:
+        raise ValueError(f"{text_dir}: {split} features have {len(table)} rows but the split "
+                         f"has {num_windows} windows: text and windows do not belong together")
+    feat = np.zeros((num_windows, table.shape[1]), np.float32)
+    valid = np.zeros(num_windows, bool)
+    ok = np.isfinite(table).all(1)
+    feat[: len(table)][ok] = table[ok]
+    valid[: len(table)] = ok
+    return feat, valid
+
+
+def _feature_dim(text_dir: str | Path, slug: str | None) -> int:
+    base = Path(text_dir) / "features"
+    tables = sorted((base / slug).glob("*.npy") if slug else base.glob("*/*.npy"))
+    return int(np.load(tables[0], mmap_mode="r").shape[1])
+
+
+def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split: str, *,
+                    slug: str | None = None, text_dim: int | None = None,
+                    all_fields: bool = False) -> dict[str, np.ndarray]:
+    """The split's model fields (every field with `all_fields`) plus text_feat/text_valid.
+
+    text_dir None: no language input (text_valid all False, zeros of `text_dim`).
+    """
+    arrays = store.load_split(windows_dir, split)
+    n = len(arrays["lat"])
+    out = dict(arrays) if all_fields else {k: arrays[k] for k in MODEL_FIELDS}
+    if text_dir is None:
+        if text_dim is None:
+            raise ValueError("text_dim is needed when there is no text folder")
+        out["text_feat"] = np.zeros((n, text_dim), np.float32)
+        out["text_valid"] = np.zeros(n, bool)
+    else:
+        out["text_feat"], out["text_valid"] = text_features(text_dir, split, n, slug=slug)
+    return out
+
+
+def forecast_source(windows_dir: str | Path, text_dir: str | Path | None, split: str,
+                    **kw) -> ArraySource:
+    """An ArraySource over `forecast_arrays(...)` (in memory)."""
+    return ArraySource(forecast_arrays(windows_dir, text_dir, split, **kw))
+
+
+def task_of(windows_dir: str | Path) -> tasks_lib.TaskSpec:
+    return store.task_from_meta(store.load_meta(windows_dir))
+
+
+def batch_fields(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The fields of a (possibly full) window batch that go to the device."""
+    return {k: batch[k] for k in (*MODEL_FIELDS, *TEXT_FIELDS)}
+
+
+def pad_batch(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.ndarray], int]:
+    """Fill a short last batch up to `size` rows by repeating its rows (so every padded
+    row is a real, finite window); returns (batch, number of real rows)."""
+    n = len(next(iter(batch.values())))
+    if n == size:
+        return batch, n
+    if n > size or n == 0:
+        raise ValueError(f"cannot pad a batch of {n} rows to {size}")
+    idx = np.arange(size) % n
+    return {k: v[idx] for k, v in batch.items()}, n
+
+
+def spread_subset(arrays: dict[str, np.ndarray], limit: int) -> dict[str, np.ndarray]:
+    """`limit` windows spread evenly over the split (all of them when limit is 0 or more
+    than there are): a quick validation that still sees every part of the recordings."""
+    n = len(next(iter(arrays.values())))
+    if not limit or limit >= n:
+        return arrays
+    idx = np.linspace(0, n - 1, int(limit)).round().astype(np.int64)
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+def iter_eval_batches(arrays: dict[str, np.ndarray], batch_size: int, *,
+                      limit: int = 0):
+    """Yield (padded batch, real rows, start index) over the arrays in order
+    (`limit`: only the first `limit` windows)."""
+    n = len(next(iter(arrays.values())))
+    if limit:
+        n = min(n, limit)
+    for start in range(0, n, batch_size):
+        stop = min(start + batch_size, n)
+        batch = {k: v[start:stop] for k, v in arrays.items()}
+        batch, real = pad_batch(batch, batch_size)
+        yield batch, real, start

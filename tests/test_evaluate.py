@@ -1,0 +1,65 @@
+"""The evaluation CLI: table next to constant velocity, JSON, PNGs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.test_train import COUNTS, compile_cache, make_data, tiny_config  # noqa: F401
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, compile_cache):  # noqa: F811
+    from cotdrive_jax.train import train_and_evaluate
+
+    root = tmp_path_factory.mktemp("eval")
+    data = make_data(root / "data")
+    work = root / "work"
+    train_and_evaluate(tiny_config(data, **{"train.epochs": 1}), work)
+    return data, work
+
+
+def test_evaluate_cli_table_json_png(trained, capsys):
+    from cotdrive_jax import evaluate
+
+    data, work = trained
+    evaluate.main(["--workdir", str(work), "--figures", "2"])
+    out = capsys.readouterr().out
+    assert "| CoT-Drive (ours)" in out and "| constant velocity" in out
+    assert "| 1 s" in out and "| 2 s" in out and "AVG" in out and "minADE_" in out
+    report = json.loads((work / "eval" / "test.json").read_text())
+    assert report["checkpoint"] == "best" and report["windows"] == COUNTS["test"]
+    for name in ("model", "constant_velocity"):
+        assert report[name]["num_windows"] == COUNTS["test"]
+        assert np.isfinite(report[name]["rmse_avg"])
+    pngs = sorted((work / "eval").glob("test_window*.png"))
+    assert len(pngs) == 2 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+
+
+def test_constant_velocity_through_the_same_metrics(trained):
+    from cotdrive_jax import evaluate
+    from cotdrive_jax.baselines import constant_velocity
+    from cotdrive_jax.data import forecast_inputs
+    from cotdrive_jax.metrics import ForecastMetrics
+
+    data, work = trained
+    report = evaluate.evaluate(work, "val", which="latest", figures=0, print_table=False)
+    assert report["checkpoint"] == "latest"
+    arr = forecast_inputs.forecast_arrays(data / "windows", data / "text", "val")
+    task = forecast_inputs.task_of(data / "windows")
+    m = ForecastMetrics(task)
+    cv = constant_velocity(hist=arr["hist"], hist_valid=arr["hist_valid"],
+                           fut_steps=task.fut_steps, dt=task.dt)
+    m.update(pred=cv, fut=arr["fut"], fut_valid=arr["fut_valid"], agent_type=arr["agent_type"])
+    want = m.result()
+    for k in ("rmse_1s", "rmse_2s", "rmse_avg", "ade", "fde"):
+        assert report["constant_velocity"][k] == pytest.approx(want[k], rel=1e-6)
+
+
+def test_evaluate_needs_a_trained_workdir(tmp_path):
+    from cotdrive_jax import evaluate
+
+    with pytest.raises(SystemExit):
+        evaluate.main(["--workdir", str(tmp_path)])

@@ -1,0 +1,284 @@
+"""Training: overfitting, determinism, NaN stop, kill -9 and resume, data joining.
+
+Tiny configs on small generated windows; text features are random arrays in the layout
+text.features.load_features reads. Compiled programs are shared between tests (and their
+subprocesses) through jax's persistent compilation cache in a temporary folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.window_fixtures import small_task, write_prepared
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "sumo_highway.py"
+TEXT_DIM = 8
+COUNTS = {"train": 32, "val": 12, "test": 12}
+
+
+def make_data(root: Path, counts=None, *, seed: int = 0, missing_text: int = 2) -> Path:
+    """Prepared windows in root/windows and random text features in root/text (the last
+    `missing_text` rows of each split absent, one NaN row: unannotated windows)."""
+    counts = counts or COUNTS
+    task = small_task("highway", hist_steps=6, fut_steps=10)  # 5 Hz: horizons 1 s and 2 s
+    write_prepared(root / "windows", task, counts, seed=seed)
+    feats = root / "text" / "features" / "fake-encoder-max"
+    feats.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for split, n in counts.items():
+        table = rng.normal(size=(n - missing_text, TEXT_DIM)).astype(np.float32)
+        table[1] = np.nan
+        np.save(feats / f"{split}.npy", table)
+    return root
+
+
+def tiny_config(data: Path, **overrides):
+    from cotdrive_jax.train import load_config
+
+    c = load_config(f"{CONFIG}:tiny")
+    c.data.windows = str(data / "windows")
+    c.data.text = str(data / "text")
+    for key, value in overrides.items():
+        node = c
+        *path, last = key.split(".")
+        for p in path:
+            node = node[p]
+        node[last] = value
+    return c
+
+
+_CACHE: list[Path] = []  # one folder for every module that imports the fixture
+
+
+@pytest.fixture(scope="session")
+def compile_cache(tmp_path_factory):
+    """A persistent jax compilation cache for this session (and its subprocesses)."""
+    import jax
+
+    if _CACHE:
+        return _CACHE[0]
+    path = tmp_path_factory.mktemp("jax_cache")
+    _CACHE.append(path)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:  # jax decides once per process whether to use the cache: ask it again
+        from jax._src import compilation_cache
+
+        compilation_cache.reset_cache()
+    except (ImportError, AttributeError):
+        pass
+    return path
+
+
+@pytest.fixture(scope="session")
+def data(tmp_path_factory):
+    return make_data(tmp_path_factory.mktemp("train_data"))
+
+
+def child_env(cache: Path, devices: int = 1) -> dict:
+    env = dict(os.environ)
+    env.update(JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONPATH=str(REPO))
+    if devices > 1:  # (flags are part of the cache key: 1 device shares this process's)
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                            f" --xla_force_host_platform_device_count={devices}").strip()
+    return env
+
+
+def rows(workdir: Path, split: str | None = None) -> list[dict]:
+    from cotdrive_jax.train import MetricsLog
+
+    out = MetricsLog.read(Path(workdir) / "metrics.jsonl")
+    return [r for r in out if split is None or r["split"] == split]
+
+
+# ------------------------------------------------------------------------ data joining
+def test_forecast_arrays_join_text(data):
+    from cotdrive_jax.data import forecast_inputs
+
+    arr = forecast_inputs.forecast_arrays(data / "windows", data / "text", "train")
+    n = COUNTS["train"]
+    assert arr["text_feat"].shape == (n, TEXT_DIM) and arr["text_feat"].dtype == np.float32
+    want = np.ones(n, bool)
+    want[1] = False  # the NaN row
+    want[-2:] = False  # past the end of the table
+    np.testing.assert_array_equal(arr["text_valid"], want)
+    assert np.isfinite(arr["text_feat"]).all() and not arr["text_feat"][~want].any()
+    assert set(arr) == {*forecast_inputs.MODEL_FIELDS, *forecast_inputs.TEXT_FIELDS}
+    padded, real = forecast_inputs.pad_batch({k: v[:3] for k, v in arr.items()}, 8)
+    assert real == 3 and len(padded["hist"]) == 8
+    np.testing.assert_array_equal(padded["lat"][3:6], arr["lat"][:3])
+
+
+def test_split_without_features_is_unannotated(tmp_path):
+    from cotdrive_jax.data import forecast_inputs
+
+    data = make_data(tmp_path)
+    (data / "text" / "features" / "fake-encoder-max" / "val.npy").unlink()
+    arr = forecast_inputs.forecast_arrays(data / "windows", data / "text", "val")
+    assert arr["text_feat"].shape == (COUNTS["val"], TEXT_DIM) and not arr["text_valid"].any()
+    for f in (data / "text" / "features" / "fake-encoder-max").glob("*.npy"):
+        f.unlink()
+    with pytest.raises(FileNotFoundError, match="no features for split"):
+        forecast_inputs.forecast_arrays(data / "windows", data / "text", "val")
+
+
+def test_missing_folders_named(tmp_path, data):
+    from cotdrive_jax.train import train_and_evaluate
+
+    c = tiny_config(data)
+    c.data.windows = str(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="(?s)nowhere.*cotdrive_jax.data.prepare"):
+        train_and_evaluate(c, tmp_path / "w")
+    c = tiny_config(data, **{"language.source": "student"})
+    with pytest.raises(ValueError, match="student_text"):
+        train_and_evaluate(c, tmp_path / "w")
+
+
+# ---------------------------------------------------------------- overfit, determinism
+def test_tiny_overfits_a_handful_of_windows(tmp_path, compile_cache):
+    from cotdrive_jax.train import train_and_evaluate
+
+    data = make_data(tmp_path / "d", {"train": 8, "val": 8, "test": 8}, missing_text=0)
+    # 4 steps per "epoch" over the same 8 windows: the very program the other tests
+    # compile (the learning-rate cycle is 4 steps there too), found in the cache.
+    c = tiny_config(data, **{"train.epochs": 40, "train.steps_per_epoch": 4,
+                             "train.log_every": 4, "train.ckpt_every": 10_000,
+                             "eval.val_every": 0})
+    summary = train_and_evaluate(c, tmp_path / "w")
+    assert summary["steps"] == 160 and summary["samples_per_s"] > 0
+    loss = [r["loss"] for r in rows(tmp_path / "w", "train")]
+    assert len(loss) == 40
+    # (The stage-2 loss is an NLL and may go below zero: that counts as a 10x drop too.)
+    assert np.mean(loss[-5:]) < loss[0] / 10, (loss[0], loss[-5:])
+
+
+def test_same_seed_same_metrics(tmp_path, data, compile_cache):
+    from cotdrive_jax.train import train_and_evaluate
+
+    c = tiny_config(data, **{"train.epochs": 1})
+    a = train_and_evaluate(c, tmp_path / "a")
+    b = train_and_evaluate(c, tmp_path / "b")
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert a["val"] == b["val"] and a["val"]["num_windows"] == COUNTS["val"]
+    c2 = tiny_config(data, **{"train.epochs": 1, "seed": 1})
+    other = train_and_evaluate(c2, tmp_path / "c")
+    assert other["val"]["loss"] != a["val"]["loss"]
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert cfg["model"]["text_dim"] == TEXT_DIM and cfg["model"]["fut_steps"] == 10
+    tags = event_tags(tmp_path / "a" / "tb")
+    assert {"train/loss", "train/lr", "val/rmse_avg", "val/loss"} <= tags
+
+
+def event_tags(logdir: Path) -> set[str]:
+    """Scalar tags of TensorBoard event files (TFRecord framing of Event protos)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    tags = set()
+    for path in logdir.glob("events.out.tfevents.*"):
+        data = path.read_bytes()
+        pos = 0
+        while pos + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[pos: pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12: pos + 12 + n])
+            tags.update(v.tag for v in event.summary.value)
+            pos += 12 + n + 4
+    return tags
+
+
+def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, data, compile_cache,
+                                                  monkeypatch):
+    from cotdrive_jax import train
+    from cotdrive_jax.checkpoint import RunCheckpoints
+
+    real = train.forecast_inputs.batch_fields
+    calls = {"n": 0}
+
+    def poisoned(batch):  # the 6th training batch (8 rows; val batches have 16) gets NaN
+        out = real(batch)
+        calls["n"] += len(out["lat"]) == 8
+        if calls["n"] == 6 and len(out["lat"]) == 8:
+            out = dict(out, fut=np.full_like(out["fut"], np.nan))
+        return out
+
+    monkeypatch.setattr(train.forecast_inputs, "batch_fields", poisoned)
+    c = tiny_config(data, **{"train.ckpt_every": 4})
+    with pytest.raises(train.NonFiniteLoss, match="at step 6 .*step 4"):
+        train.train_and_evaluate(c, tmp_path / "w")
+    ck = RunCheckpoints(tmp_path / "w")
+    assert ck.latest.all_steps() == [4]
+    ck.close()
+    assert rows(tmp_path / "w", "error")[0]["step"] == 6
+    # Resuming without the poison continues from the good step 4.
+    monkeypatch.setattr(train.forecast_inputs, "batch_fields", real)
+    summary = train.train_and_evaluate(c, tmp_path / "w")
+    assert summary["steps"] == 8 and np.isfinite(summary["val"]["loss"])
+
+
+# ---------------------------------------------------------------------- kill and resume
+CHILD = textwrap.dedent("""
+    import sys, time
+    from cotdrive_jax import train
+    stop = int(sys.argv[1])
+    write = train.MetricsLog.write
+    def slow_write(self, row):
+        write(self, row)
+        if row.get("step") == stop and row.get("split") == "train":
+            print("REACHED", stop, flush=True)
+            time.sleep(600)
+    train.MetricsLog.write = slow_write
+    train.main(["train"] + sys.argv[2:])
+""")
+
+
+def test_kill_mid_epoch_and_resume_equals_uninterrupted(tmp_path, data, compile_cache):
+    from cotdrive_jax.train import train_and_evaluate
+
+    overrides = {"train.epochs": 2, "train.ckpt_every": 2, "train.log_every": 1}
+    flags = [f"--config={CONFIG}:tiny", f"--config.data.windows={data / 'windows'}",
+             f"--config.data.text={data / 'text'}"] + [
+        f"--config.{k}={v}" for k, v in overrides.items()]
+    work = tmp_path / "killed"
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    env = child_env(compile_cache)
+    # 4 steps per epoch: killed in step 7 (epoch 2; the newest checkpoint is step 6), so
+    # the resumed run drops step 7's row and runs steps 7 and 8 again.
+    proc = subprocess.Popen([sys.executable, str(script), "7", *flags, f"--workdir={work}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env, cwd=REPO)
+    deadline = time.time() + 240
+    out = []
+    for line in proc.stdout:
+        out.append(line)
+        if line.startswith("REACHED") or time.time() > deadline:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert any(x.startswith("REACHED") for x in out), "".join(out[-30:])
+    assert max(r["step"] for r in rows(work)) == 7
+    resumed = subprocess.run([sys.executable, "-m", "cotdrive_jax.train", *flags,
+                              f"--workdir={work}"], capture_output=True, text=True,
+                             env=env, cwd=REPO, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert "resumed" in resumed.stderr and "at step 6" in resumed.stderr
+
+    ref = train_and_evaluate(tiny_config(data, **overrides), tmp_path / "ref")
+    killed = json.loads((work / "summary.json").read_text())
+    assert rows(work) == rows(tmp_path / "ref")
+    assert killed["val"] == ref["val"] and killed["best_step"] == ref["best_step"]

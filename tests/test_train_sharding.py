@@ -1,0 +1,75 @@
+"""Data-parallel training on 2 and 4 fake CPU devices gives the 1-device losses.
+
+One subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4 (set before jax
+is imported) trains the same tiny run over meshes of the first 2 and of all 4 devices
+(config.train.devices) through the real loop, steps issued back to back (DESIGN.md 9:
+the loop waits for each step, so no rendezvous hang); the 1-device reference runs in the
+test process.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from tests.test_train import (  # noqa: F401
+    REPO,
+    child_env,
+    compile_cache,
+    make_data,
+    rows,
+    tiny_config,
+)
+
+OVERRIDES = {"train.epochs": 2, "train.log_every": 1, "eval.val_every": 0}
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax
+    assert jax.device_count() == 4, jax.devices()
+    from tests.test_train import rows, tiny_config
+    from tests.test_train_sharding import OVERRIDES
+    from cotdrive_jax.train import train_and_evaluate
+    from pathlib import Path
+    data, work = Path(sys.argv[1]), Path(sys.argv[2])
+    out = {}
+    for n in (2, 4):
+        c = tiny_config(data, **{"train.devices": n, **OVERRIDES})
+        s = train_and_evaluate(c, work / f"d{n}")
+        out[n] = {"loss": [r["loss"] for r in rows(work / f"d{n}", "train")],
+                  "traj_nll": [r["traj_nll"] for r in rows(work / f"d{n}", "train")],
+                  "devices": s["devices"]}
+    try:
+        train_and_evaluate(tiny_config(data, **{"train.batch_size": 6}), work / "bad")
+    except ValueError as e:
+        out["error"] = str(e)
+    print("RESULT", json.dumps(out))
+""")
+
+
+def test_two_and_four_devices_match_one(tmp_path, compile_cache):  # noqa: F811
+    from cotdrive_jax.train import train_and_evaluate
+
+    data = make_data(tmp_path / "data")
+    # The 1-device reference runs here (its program is in the session's cache).
+    ref = train_and_evaluate(tiny_config(data, **OVERRIDES, **{"train.devices": 1}),
+                             tmp_path / "d1")
+    one = {"loss": [r["loss"] for r in rows(tmp_path / "d1", "train")],
+           "traj_nll": [r["traj_nll"] for r in rows(tmp_path / "d1", "train")],
+           "devices": ref["devices"]}
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(data), str(tmp_path / "w")],
+                          capture_output=True, text=True, env=child_env(compile_cache, 4),
+                          cwd=REPO, timeout=420)
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = json.loads(lines[0][len("RESULT "):])
+    assert one["devices"] == 1 and len(one["loss"]) == 8
+    for n in ("2", "4"):
+        assert out[n]["devices"] == int(n)
+        np.testing.assert_allclose(out[n]["loss"], one["loss"], rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(out[n]["traj_nll"], one["traj_nll"], rtol=2e-4, atol=2e-5)
+    assert "not divisible by the 4 devices" in out["error"]
