@@ -6,20 +6,7 @@
 Needs the highD CSV files (not shipped); prepare the windows and Highway-Text first (PREPARE).
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
-
-def _common():
-    name = "cotdrive_configs_common"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("common.py"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
+from cotdrive_jax import config_common as common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.prepare --source highd --path /path/to/highD/data"
@@ -30,10 +17,10 @@ PREPARE = "\n".join([
 
 
 def get_config(arg=None):
-    c = _common().base_config(name="highd", task="highway", windows="runs/highd/windows",
+    c = common.base_config(name="highd", task="highway", windows="runs/highd/windows",
                               text="runs/highd/text/highway", prepare=PREPARE, arg=arg)
     return c
 
 
 def sweep(add):
-    _common().sweep_ensembles_and_ablations(add)
+    common.sweep_ensembles_and_ablations(add)

@@ -9,20 +9,7 @@ The default is sized for the main job on a 2-core CPU (training + evaluation wit
 layers, ensemble 3x2, 16 epochs of every training window).
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
-
-def _common():
-    name = "cotdrive_configs_common"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("common.py"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
+from cotdrive_jax import config_common as common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.main --workdir runs/sumo_highway",
@@ -37,14 +24,12 @@ PREPARE = "\n".join([
 
 
 def get_config(arg=None):
-    common = _common()
     a = common.parse_arg(arg, lazy=True, paper=False)
     c = common.base_config(name="sumo_highway", task="highway",
                            windows="runs/sumo_highway/windows",
                            text="runs/sumo_highway/text/highway", prepare=PREPARE,
-                           arg=_strip(arg, "paper"))
-    if not a.paper and not a.get("tiny", False):
-        size_for_main_job(c)
+                           arg=_strip(arg, "paper"),
+                           size=None if a.paper else size_for_main_job)
     return c
 
 
@@ -71,4 +56,4 @@ def _strip(arg, word):
 
 
 def sweep(add):
-    _common().sweep_ensembles_and_ablations(add)
+    common.sweep_ensembles_and_ablations(add)

@@ -6,20 +6,7 @@
 Simulate, prepare and annotate first (PREPARE).
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
-
-def _common():
-    name = "cotdrive_configs_common"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("common.py"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
+from cotdrive_jax import config_common as common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.simulate urban --minutes 10 --seed 0 --out"
@@ -32,10 +19,10 @@ PREPARE = "\n".join([
 
 
 def get_config(arg=None):
-    c = _common().base_config(name="sumo_urban", task="urban", windows="runs/sumo_urban/windows",
+    c = common.base_config(name="sumo_urban", task="urban", windows="runs/sumo_urban/windows",
                               text="runs/sumo_urban/text/urban", prepare=PREPARE, arg=arg)
     return c
 
 
 def sweep(add):
-    _common().sweep_ensembles_and_ablations(add)
+    common.sweep_ensembles_and_ablations(add)

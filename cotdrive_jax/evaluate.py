@@ -39,7 +39,7 @@ CV_NAME = "constant velocity"
 
 
 def _eval_batch_size(requested: int, mesh) -> int:
-    n = mesh.devices.size * jax.process_count()
+    n = mesh.devices.size  # every process's devices: the global batch splits over them
     return max(n, -(-int(requested) // n) * n)
 
 
@@ -57,9 +57,11 @@ class SplitRunner:
 
         self.mesh, self.task, self.config = mesh, task, config
         self.batch_size = _eval_batch_size(batch_size or config.eval.batch_size, mesh)
-        num_modes = config.model.num_lat * config.model.num_lon
+        from cotdrive_jax.model.config import num_modes as model_modes
+
+        num_modes = model_modes(config.model)  # 1 for ensemble "0"
         k = top_k if top_k is not None else config.eval.get("top_k", 0)
-        self.k = int(k) or num_modes
+        self.k = min(int(k) or num_modes, num_modes)  # the k actually scored
         alpha, num_lon, k_ = float(config.train.alpha), int(config.model.num_lon), self.k
 
         def step(params, rest, batch):
@@ -309,6 +311,8 @@ def evaluate(workdir: str | Path, split: str = "test", *, which: str = "best",
     mink = min_k_table({MODEL_NAME: out["model"]}, runner.k)
     n = out["model"]["num_windows"]
     report = {"split": split, "task": task.name, "windows": n, **info,
+              # fraction of windows with an annotation (the rest have no language input)
+              "text_annotated": float(np.mean(arrays["text_valid"])),
               "model": out["model"], "constant_velocity": out["constant_velocity"],
               "loss": out["loss"], "seconds": out["seconds"], "top_k": runner.k,
               "table": table, "min_k_table": mink, "workdir": str(workdir)}

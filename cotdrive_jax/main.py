@@ -127,7 +127,8 @@ def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
     from cotdrive_jax import train
 
     cfg = train.load_config(config)
-    cfg.data.windows, cfg.data.text = str(windows), str(text)
+    # Absolute: evaluate and resumed runs read them from config.json, from any cwd.
+    cfg.data.windows, cfg.data.text = str(windows.resolve()), str(text.resolve())
     for item in overrides:
         set_override(cfg, item)
     out = workdir / "train"

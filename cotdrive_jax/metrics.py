@@ -226,6 +226,8 @@ class ForecastMetrics:
             out[f"count_{h:g}s"] = int(n)
             if r is not None:
                 rmses.append(r)
+        # Over the horizons that have windows (all of them on real data; a tiny split may
+        # have none at the far horizons, and training still needs a number to rank by).
         out["rmse_avg"] = float(np.mean(rmses)) if rmses else None
         out["ade"] = ratio(self.ade_sum, self.count)
         out["fde"] = ratio(self.fde_sum, self.count)

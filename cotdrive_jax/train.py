@@ -42,6 +42,7 @@ import importlib.util
 import json
 import logging
 import math
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -350,6 +351,11 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     if start is not None:
         state, meta = ckpts.restore(start, abstract(state), iterator)
         log.info("resumed from %s at step %d", workdir / "checkpoints", start)
+    elif lead and (workdir / "best").exists():
+        # A fresh run in a reused workdir: an old best/ would outrank (or shadow) this
+        # run's, and evaluate would score the old parameters.
+        log.info("fresh run: removing the previous run's %s", workdir / "best")
+        shutil.rmtree(workdir / "best")
     step = int(jax.device_get(state["step"]))
     mlog = MetricsLog(workdir, resume_step=start, enabled=lead)
 

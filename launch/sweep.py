@@ -134,7 +134,11 @@ def main(argv=None) -> int:
     p.add_argument("--list", action="store_true", help="print the run names and stop")
     args = p.parse_args(argv)
 
-    path = args.config.partition(":")[0]
+    # The runs execute with cwd=REPO: resolve both paths against the caller's cwd here.
+    path, colon, arg = args.config.partition(":")
+    path = str(Path(path).resolve())
+    args.config = path + colon + arg
+    args.workdir = args.workdir.resolve()
     overrides = collect(path)
     runs = [{"name": run_name(o), "overrides": o} for o in overrides]
     if args.only:

@@ -41,9 +41,8 @@ def test_sumo_highway_paper_variant_is_the_paper_setting():
 
 
 def test_parse_arg():
+    from cotdrive_jax import config_common as common
     from cotdrive_jax.train import load_config_module
-
-    common = load_config_module(REPO / "configs" / "common.py")
     a = common.parse_arg("tiny,ensemble=3x3,epochs=2", **common.ARG_DEFAULTS)
     assert (a.tiny, a.ensemble, a.epochs, a.bf16) == (True, "3x3", 2, False)
     with pytest.raises(ValueError, match="unknown"):

@@ -59,12 +59,16 @@ def test_output_contract(tiny):
         assert v.dtype == np.float32 and np.isfinite(v).all()
     traj = out["traj"]
     assert (traj[..., 2:4] > 0).all() and (np.abs(traj[..., 4]) < 1).all()
-    # Probabilities normalise; the joint is lat x lon with m = lat * num_lon + lon.
+    # Probabilities normalise; the joint P_bar(m), m = lat * num_lon + lon, is the members'
+    # mean of P_q(lat) P_q(lon), and its marginals are the lateral / longitudinal P_bar.
     for k in ("mode_log_prob", "lat_log_prob", "lon_log_prob"):
         np.testing.assert_allclose(np.exp(out[k]).sum(-1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.exp(out["member_lat_log_prob"]).sum(-1), 1.0, atol=1e-5)
-    joint = out["lat_log_prob"][:, :, None] + out["lon_log_prob"][:, None, :]
-    np.testing.assert_allclose(out["mode_log_prob"], joint.reshape(B, m), atol=1e-5)
+    pj = (np.exp(out["member_lat_log_prob"])[:, :, :, None]
+          * np.exp(out["member_lon_log_prob"])[:, :, None, :]).mean(0)
+    np.testing.assert_allclose(np.exp(out["mode_log_prob"]), pj.reshape(B, m), atol=1e-5)
+    np.testing.assert_allclose(pj.sum(2), np.exp(out["lat_log_prob"]), atol=1e-5)
+    np.testing.assert_allclose(pj.sum(1), np.exp(out["lon_log_prob"]), atol=1e-5)
     # P_bar is the members' mean; H_bar = -(1/Q) sum_q sum_c P_bar log P_q, both factors.
     for f in ("lat", "lon"):
         members = out[f"member_{f}_log_prob"]

@@ -41,12 +41,19 @@ def text_features(text_dir: str | Path, split: str, num_windows: int, *,
     """(text_feat (N, D) float32 with zeros where missing, text_valid (N,) bool)."""
     from cotdrive_jax.text.features import load_features
 
+    base = Path(text_dir) / "features"
+    if slug and not (base / slug).is_dir():
+        found = sorted(p.name for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
+        raise FileNotFoundError(f"{base / slug}: no features for data.feature_slug={slug!r}; "
+                                f"{base} holds {found or 'none'}")
     try:
         table = np.asarray(load_features(text_dir, split, slug=slug or None), np.float32)
     except FileNotFoundError:
         # A text dataset built for some splits only (build_dataset --split ...): this
-        # split's windows are unannotated. Without any feature table the error stands.
-        if not list((Path(text_dir) / "features").glob("*/*.npy")):
+        # split's windows are unannotated. Training without any train features would
+        # silently be the no-language ablation, so there (and with no feature table at
+        # all) the error stands.
+        if split == "train" or not list(base.glob("*/*.npy")):
             raise
         log.warning("%s: no %s features; its %d windows count as unannotated", text_dir,
                     split, num_windows)

@@ -157,7 +157,10 @@ def aggregate(logits, num_lat: int, num_lon: int) -> dict:
     lon = jax.nn.logsumexp(lon_q, 0) - math.log(q)
     entropy = -(jnp.exp(lat)[None] * lat_q).sum(-1).mean(0) \
         - (jnp.exp(lon)[None] * lon_q).sum(-1).mean(0)
-    mode = (lat[:, :, None] + lon[:, None, :]).reshape(b, num_lat * num_lon)
+    # P_bar over joint modes (DESIGN.md 4): the mean of each member's joint
+    # P_q(lat) P_q(lon); its marginals are exactly lat and lon above.
+    joint = lat_q[:, :, :, None] + lon_q[:, :, None, :]
+    mode = (jax.nn.logsumexp(joint, 0) - math.log(q)).reshape(b, num_lat * num_lon)
     return {"member_lat_log_prob": lat_q, "member_lon_log_prob": lon_q,
             "lat_log_prob": lat, "lon_log_prob": lon, "mode_log_prob": mode,
             "entropy": entropy}

@@ -87,8 +87,11 @@ def _guess(value: str):
 
 
 def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
-                arg: str | None = None) -> ml_collections.ConfigDict:
-    """The fields every dataset's config shares. `task` is "highway" or "urban"."""
+                arg: str | None = None, size=None) -> ml_collections.ConfigDict:
+    """The fields every dataset's config shares. `task` is "highway" or "urban".
+
+    `size(c)`, when given, resizes the defaults (a dataset's own budget) before the `arg`
+    variants and overrides (tiny, ensemble=, bf16, epochs=) apply, so those always win."""
     from cotdrive_jax.model import model_config
 
     a = parse_arg(arg, **ARG_DEFAULTS)
@@ -140,6 +143,8 @@ def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
     c.eval.top_k = 0  # modes for minADE_k / minFDE_k / MR_k (0: every mode)
     c.eval.figures = 4  # PNGs of predicted modes for this many test windows
 
+    if size is not None and not a.tiny:
+        size(c)
     if a.tiny:
         tiny(c)
     if a.ensemble:
@@ -181,13 +186,3 @@ def sweep_ensembles_and_ablations(add) -> None:
     add(**{"model.use_interaction": False})
     add(**{"model.cross": "mlp"})
     add(**{"model.decoder": "mlp"})
-
-
-def require_folder(path: str, what: str, prepare: str) -> None:
-    """A clear error naming a missing data folder and how to make it."""
-    from pathlib import Path
-
-    if not Path(path).is_dir():
-        raise FileNotFoundError(f"{what} folder {path!r} not found. Prepare it with:\n"
-                                f"{prepare}\nor point the config at it "
-                                f"(--config.data.windows=... --config.data.text=...)")
