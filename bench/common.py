@@ -25,8 +25,20 @@ def result(rows, **extra) -> dict:
                      for n, v, u, tg in rows], **extra}
 
 
-def print_rows(rows) -> None:
-    print(f"\n{'measure':78s} {'value':>12s}  unit          target")
+def print_rows(rows, width: int = 78) -> None:
+    print(f"\n{'measure':{width}s} {'value':>12s}  unit          target")
     for name, value, unit, target in rows:
-        tg = "" if target is None else f">= {target:g} ({'met' if value >= target else 'missed'})"
-        print(f"{name:78s} {value:12,.2f}  {unit:13s} {tg}")
+        tg = "" if target is None else f">= {target:g} ({'met' if value >= target else 'MISSED'})"
+        print(f"{name:{width}s} {value:12,.2f}  {unit:13s} {tg}")
+
+
+def median_time(fn, repeats: int) -> float:
+    """Median wall seconds of `repeats` calls of `fn` (warm it up first)."""
+    import numpy as np
+
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import ROOT, print_rows, result
+from common import ROOT, median_time, print_rows, result
 
 TRAIN_BATCH, INFER_BATCH, INFER_BATCHES = 64, 128, 10
 
@@ -54,15 +54,6 @@ def load_arrays(args):
 def take(arrays, start: int, n: int) -> dict:
     idx = (start + np.arange(n)) % len(arrays["lat"])
     return {k: v[idx] for k, v in arrays.items()}
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def bench_dtype(arrays, task, args, dtype: str) -> tuple[list, dict]:

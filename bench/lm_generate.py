@@ -44,6 +44,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import median_time, print_rows  # noqa: E402
+
 from cotdrive_jax.io_utils import write_json  # noqa: E402
 
 TORCH_SETTINGS = (2, 1)  # threads, each with OMP_WAIT_POLICY=PASSIVE
@@ -80,19 +82,10 @@ def student_prompts(args) -> tuple[list[str], str]:
     return [student_prompt(f) for f in facts_from_split(arrays, task, idx)], source
 
 
-def timed(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 def measure(gen_fn, prompts, new_tokens: int, repeats: int) -> dict:
     """prefill_s / decode tok/s of `gen_fn(prompts, max_new_tokens)` (already warm)."""
-    first = timed(lambda: gen_fn(prompts, 1), repeats)
-    full = timed(lambda: gen_fn(prompts, new_tokens), repeats)
+    first = median_time(lambda: gen_fn(prompts, 1), repeats)
+    full = median_time(lambda: gen_fn(prompts, new_tokens), repeats)
     return {"prefill_s": first, "full_s": full,
             "decode_tok_s": len(prompts) * (new_tokens - 1) / max(full - first, 1e-9)}
 
@@ -391,10 +384,7 @@ def main(argv=None):
         "rows": [{"name": n, "value": v, "unit": u, "target": tg} for n, v, u, tg in rows],
     }
     write_json(args.out, result)
-    print(f"\n{'measure':84s} {'value':>10s}  unit           target")
-    for n, v, u, tg in rows:
-        mark = "" if tg is None else f">= {tg:g} {'ok' if v >= tg else 'MISSED'}"
-        print(f"{n:84s} {v:10,.2f}  {u:13s}  {mark}")
+    print_rows(rows, width=84)
     print(f"\nprompts: {source}; weights: {model_name}; wrote {args.out}")
 
 

@@ -38,6 +38,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import print_rows  # noqa: E402
+
 from cotdrive_jax.io_utils import write_json  # noqa: E402
 
 TORCH_SETTINGS = (2, 1)  # threads, each with OMP_WAIT_POLICY=PASSIVE
@@ -294,10 +296,7 @@ def main(argv=None):
         "rows": [{"name": n, "value": v, "unit": u, "target": tg} for n, v, u, tg in rows],
     }
     write_json(args.out, result)
-    print(f"\n{'measure':78s} {'value':>12s}  unit          target")
-    for n, v, u, tg in rows:
-        mark = "" if tg is None else f">= {tg:g} {'ok' if v >= tg else 'MISSED'}"
-        print(f"{n:78s} {v:12,.2f}  {u:12s}  {mark}")
+    print_rows(rows)
     print(f"\ntexts: {source}; wrote {args.out}")
 
 
