@@ -38,6 +38,9 @@ def test_sumo_highway_paper_variant_is_the_paper_setting():
     assert (c.train.epochs, c.model.hidden, c.model.ensemble) == (16, 64, "3x2")
     assert load_config(f"{REPO}/configs/sumo_highway.py:tiny,ensemble=3x3").model.ensemble \
         == "3x3"
+    # The main job's sizing is a default: args given after the colon win over it.
+    c = load_config(f"{REPO}/configs/sumo_highway.py:ensemble=3x3,epochs=9")
+    assert (c.model.ensemble, c.train.epochs, c.model.hidden) == ("3x3", 9, 32)
 
 
 def test_parse_arg():

@@ -136,6 +136,18 @@ def test_split_without_features_is_unannotated(tmp_path):
         forecast_inputs.forecast_arrays(data / "windows", data / "text", "val")
 
 
+def test_train_features_and_slug_are_required(tmp_path):
+    from cotdrive_jax.data import forecast_inputs
+
+    data = make_data(tmp_path)
+    with pytest.raises(FileNotFoundError, match="feature_slug='typo'.*fake-encoder-max"):
+        forecast_inputs.forecast_arrays(data / "windows", data / "text", "val", slug="typo")
+    # No train features would silently train the no-language ablation: an error instead.
+    (data / "text" / "features" / "fake-encoder-max" / "train.npy").unlink()
+    with pytest.raises(FileNotFoundError, match="no features for split 'train'"):
+        forecast_inputs.forecast_arrays(data / "windows", data / "text", "train")
+
+
 def test_missing_folders_named(tmp_path, data):
     from cotdrive_jax.train import train_and_evaluate
 
