@@ -278,9 +278,9 @@ def min_k_table(results: dict[str, dict], k: int) -> str:
                                                                               "mr_"))]
         cells = [name] + ["-" if res.get(x) is None else f"{res[x]:.3f}" for x in ks]
         rows.append(cells + ["-"] * (4 - len(cells)))
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
-    return "\n".join("| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True))
-                     + " |" for r in rows)
+    from cotdrive_jax.metrics import markdown_table
+
+    return markdown_table(rows)
 
 
 def evaluate(workdir: str | Path, split: str = "test", *, which: str = "best",

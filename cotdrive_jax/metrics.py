@@ -278,6 +278,12 @@ def format_table(results: dict[str, dict], task) -> str:
             cells.append("-" if v is None else f"{v:.3f}" if key.startswith("mr_")
                          else f"{v:.2f}")
         rows.append(cells)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    return markdown_table(rows)
+
+
+def markdown_table(rows: list[list[str]]) -> str:
+    """Rows of cells (the first the header, the second '---' separators) as a markdown
+    table with aligned columns."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True))
                      + " |" for r in rows)

@@ -84,7 +84,7 @@ def run_one(spec: str, name: str, overrides: dict, common: list[str], root: Path
 
 
 def table(runs: list[dict], root: Path, split: str) -> tuple[str, dict]:
-    from cotdrive_jax.metrics import table_columns
+    from cotdrive_jax.metrics import markdown_table, table_columns
 
     reports = {}
     for r in runs:
@@ -114,10 +114,7 @@ def table(runs: list[dict], root: Path, split: str) -> tuple[str, dict]:
         row = [r["name"]] + (cells(rep["model"]) if rep else ["-"] * (len(cols) + 3))
         lines.append(row + [rate, r["status"]])
     lines.append(["constant velocity"] + cells(first["constant_velocity"]) + ["", ""])
-    widths = [max(len(x[i]) for x in lines) for i in range(len(head))]
-    text = "\n".join("| " + " | ".join(c.ljust(w) for c, w in zip(x, widths, strict=True))
-                     + " |" for x in lines)
-    return text, reports
+    return markdown_table(lines), reports
 
 
 def main(argv=None) -> int:
