@@ -121,3 +121,18 @@ def test_bf16_generation_and_cache_logits():
     assert gen._state["embed"]["embedding"].get_value().dtype == jnp.bfloat16
     out = gen.generate(PROMPTS, max_new_tokens=N_NEW)
     assert [len(r) for r in out] == [N_NEW] * 3
+
+
+def test_top_p_keeps_the_best_token_and_bad_settings_are_refused():
+    from cotdrive_jax.lm.generate import select
+
+    logits = jnp.array([[-1.0, 1.0, 3.0, 0.5]] * 4)
+    for i in range(4):  # a nucleus smaller than the best token's mass is the best token
+        picks = select(logits, jax.random.key(i), 1.0, 1e-6, sample=True, use_top_p=True)
+        assert picks.tolist() == [2, 2, 2, 2]
+    model, _ = load_hf(tiny_hf("llama"))
+    gen = Generator(model, pad_id=0, eos_ids=[])
+    for kw, msg in (({"top_p": 0.0}, "top_p"), ({"top_p": float("nan")}, "top_p"),
+                    ({"top_p": 1.5}, "top_p"), ({"temperature": -1.0}, "temperature")):
+        with pytest.raises(ValueError, match=msg):
+            gen.generate(PROMPTS, max_new_tokens=2, **kw)

@@ -244,3 +244,21 @@ def test_shipped_tokenizer_and_chat_template(smollm2_folder):
     assert tok.decode(ids[:start]).endswith("<|im_start|>assistant\n")
     assert tok.decode(ids[start:]) == "Scene: highway<|im_end|>\n"
     assert (smollm2_folder / "gguf_source.json").is_file()
+
+
+def test_chatml_fallback_ends_turns_with_eos_when_im_end_is_plain_text(tmp_path):
+    # A GPT-Neo / Phi-like tokenizer: no chat template, <|im_end|> not in its vocabulary.
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    from cotdrive_jax.lm.tokenizer import load_tokenizer
+
+    words = ["<|endoftext|>", "[UNK]", "hi", "there", "user", "assistant"]
+    raw = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="[UNK]"))
+    raw.pre_tokenizer = pre_tokenizers.Whitespace()
+    PreTrainedTokenizerFast(tokenizer_object=raw, eos_token="<|endoftext|>",
+                            unk_token="[UNK]").save_pretrained(tmp_path)
+    tok = load_tokenizer(tmp_path)
+    text = tok.apply_chat_template([{"role": "user", "content": "hi"},
+                                    {"role": "assistant", "content": "there"}], tokenize=False)
+    assert text.count("<|im_end|><|endoftext|>") == 2

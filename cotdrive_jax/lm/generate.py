@@ -62,7 +62,9 @@ def select(logits, key, temperature, top_p, *, sample: bool, use_top_p: bool):
         ordered = jnp.sort(logits, axis=-1)[:, ::-1]
         probs = jax.nn.softmax(ordered, axis=-1)
         before = jnp.cumsum(probs, axis=-1) - probs  # mass of the strictly better tokens
-        kept = jnp.where(before < top_p, ordered, jnp.inf)
+        # The best token is always kept (its "before" mass is 0), whatever top_p is.
+        best = jnp.arange(ordered.shape[-1]) == 0
+        kept = jnp.where((before < top_p) | best, ordered, jnp.inf)
         threshold = jnp.min(kept, axis=-1, keepdims=True)  # the worst token still kept
         logits = jnp.where(logits >= threshold, logits, -jnp.inf)
     return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
@@ -189,6 +191,10 @@ class Generator:
                  ) -> list[list[int]]:
         """New tokens of each prompt (in input order), up to and including an EOS."""
         self._check(prompt_ids, max_new_tokens)
+        if not 0.0 < top_p <= 1.0:  # also rejects NaN
+            raise ValueError(f"top_p={top_p!r}: must be in (0, 1]")
+        if not temperature >= 0.0:
+            raise ValueError(f"temperature={temperature!r}: must be >= 0 (0 = greedy)")
         sample = temperature > 0
         use_top_p = sample and top_p < 1.0
         order = np.argsort([-len(p) for p in prompt_ids], kind="stable")

@@ -188,7 +188,9 @@ def read_metadata(reader, path: Path) -> tuple[Arch, dict]:
     hidden = int(need("embedding_length"))
     heads = int(need("attention.head_count"))
     kv_heads = int(_field(reader, f"{arch_name}.attention.head_count_kv", heads))
-    head_dim = int(_field(reader, f"{arch_name}.rope.dimension_count", hidden // heads))
+    # The key width sets the tensor shapes; the rotary width may be smaller (partial rotary).
+    head_dim = int(_field(reader, f"{arch_name}.attention.key_length",
+                          _field(reader, f"{arch_name}.rope.dimension_count", hidden // heads)))
     n_tokens = len(reader.fields["tokenizer.ggml.tokens"].data) if (
         "tokenizer.ggml.tokens" in reader.fields) else None
     vocab = _field(reader, f"{arch_name}.vocab_size", n_tokens)

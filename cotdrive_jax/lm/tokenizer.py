@@ -49,6 +49,11 @@ def load_tokenizer(folder: str | os.PathLike):
     if not tok.chat_template:
         log.warning("%s: the tokenizer has no chat template; using ChatML", folder)
         tok.chat_template = DEFAULT_CHAT_TEMPLATE
+        if "<|im_end|>" not in tok.get_vocab() and tok.eos_token:
+            # <|im_end|> is plain text here (GPT-Neo, Phi-1.5): end every turn with the real
+            # EOS too, so a fine-tuned student learns to stop where generation looks for it.
+            tok.chat_template = DEFAULT_CHAT_TEMPLATE.replace(
+                "'<|im_end|>' + '\n'", "'<|im_end|>' + eos_token + '\n'")
     if tok.pad_token_id is None:
         tok.pad_token = tok.eos_token
     return tok
