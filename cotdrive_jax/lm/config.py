@@ -157,14 +157,9 @@ class LMConfig:
 
     @classmethod
     def from_folder(cls, folder: str | Path) -> LMConfig:
-        path = Path(folder) / "config.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no config.json; a model folder needs config.json "
-                                    f"and model.safetensors (or model.safetensors.index.json)")
-        try:
-            raw = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from e
+        from cotdrive_jax.text.hf_weights import read_config_json
+
+        path, raw = read_config_json(folder)
         return cls.from_hf(raw, where=str(path))
 
     def to_hf(self) -> dict:

@@ -66,16 +66,22 @@ class EncoderConfig:
         return self.hidden_size // self.num_heads
 
 
-def read_config(folder: str | Path) -> EncoderConfig:
-    """Parse `<folder>/config.json`; raise naming the file and field on anything unsupported."""
+def read_config_json(folder: str | Path, what: str = "model") -> tuple[Path, dict]:
+    """(path, parsed `<folder>/config.json`) of an HF folder; errors name the file."""
     path = Path(folder) / "config.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no config.json; an encoder folder needs config.json "
-                                f"and model.safetensors (or model.safetensors.index.json)")
+        raise FileNotFoundError(f"{path}: no config.json; {'an' if what[0] in 'aeiou' else 'a'} "
+                                f"{what} folder needs config.json and model.safetensors (or "
+                                f"model.safetensors.index.json)")
     try:
-        raw = json.loads(path.read_text())
+        return path, json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+def read_config(folder: str | Path) -> EncoderConfig:
+    """Parse `<folder>/config.json`; raise naming the file and field on anything unsupported."""
+    path, raw = read_config_json(folder, "encoder")
 
     def need(key: str):
         if key not in raw:
