@@ -56,6 +56,3 @@ class GPTNeoForCausalLM(CausalLM):
 
     def embed_inputs(self, ids, ctx):
         return self.embed(ids) + self.pos_embed(ctx.positions)
-
-    def output_head(self, h, dtype):
-        return self.embed.attend(h, dtype) if self.lm_head is None else self.lm_head(h, dtype)

@@ -246,8 +246,10 @@ class CausalLM(nnx.Module):
         """float32 logits (..., V) of final hidden states h (..., hidden)."""
         return self.output_head(h, as_dtype(dtype or self.compute_dtype))
 
+    # Every family has self.embed and self.lm_head (None when tied to the embeddings).
     def embed_inputs(self, ids, ctx):
-        raise NotImplementedError
+        """Token embeddings; a family with learned positions (GPT-Neo) adds them."""
+        return self.embed(ids)
 
     def output_head(self, h, dtype):
-        raise NotImplementedError
+        return self.embed.attend(h, dtype) if self.lm_head is None else self.lm_head(h, dtype)

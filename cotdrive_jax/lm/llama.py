@@ -53,9 +53,3 @@ class LlamaForCausalLM(CausalLM):
         self.norm = RMSNorm(cfg.hidden_size, cfg.norm_eps)
         self.lm_head = (None if cfg.tie_word_embeddings else
                         Linear(cfg.hidden_size, cfg.vocab_size, bias=False, rngs=rngs))
-
-    def embed_inputs(self, ids, ctx):
-        return self.embed(ids)
-
-    def output_head(self, h, dtype):
-        return self.embed.attend(h, dtype) if self.lm_head is None else self.lm_head(h, dtype)

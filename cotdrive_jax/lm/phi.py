@@ -37,11 +37,3 @@ class PhiForCausalLM(CausalLM):
         self.lm_head = (None if cfg.tie_word_embeddings else
                         Linear(cfg.hidden_size, cfg.vocab_size, bias=cfg.lm_head_bias,
                                rngs=rngs))
-
-    def embed_inputs(self, ids, ctx):
-        return self.embed(ids)
-
-    def output_head(self, h, dtype):
-        if self.lm_head is None:
-            return self.embed.attend(h, dtype)
-        return self.lm_head(h, dtype)
