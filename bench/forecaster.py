@@ -24,10 +24,18 @@ with dtype=bfloat16, i.e. CPU autocast to bf16), each worker measures:
   the phase starts) from before the model is built through compiling and training, in
   MiB (compiler memory included, both sides); JAX also reports XLA's buffer plan of the
   compiled train step (arguments + outputs + temporaries: its steady working set);
-- FLOPs per train step and per inference batch from XLA's cost analysis of the compiled
-  programs (the same function on both sides, so one count serves both), the achieved
-  FLOP/s, and that as a fraction of the worker's own attainable matmul FLOP/s
-  (bench/matmul_flops.py: the best square-GEMM rate at that setting and dtype).
+- matmul FLOPs per train step and per inference batch: every dot of the compiled XLA
+  programs times its loop trip counts (bench/hlo_stats.py; XLA's cost analysis counts a
+  scan body once), the useful work of the model, used for both sides (the torch twin
+  does somewhat more: its decoder LSTM projects the mode one-hot with the shared input);
+  the achieved FLOP/s as a fraction of the worker's own attainable matmul FLOP/s
+  (bench/matmul_flops.py: the best square-GEMM rate at that setting and dtype);
+- where the train step's time goes: `PROFILE_STEPS` steps under each side's profiler
+  (JAX: jax.profiler's trace, every XLA op classed as matmul (dots and the fusions that
+  hold one) or other; torch eager: torch.profiler self times of the GEMM ops, the oneDNN
+  LSTM layers, the SDPA kernels and the rest), and the Amdahl bound it implies: were
+  every non-matmul JAX op free, JAX / eager could not exceed eager's step time over
+  JAX's matmul time.
 Ratios: JAX / torch eager and JAX / torch.compile at the matching setting (JAX on N
 cores vs torch at N threads). Targets: training >= 3x eager and
 >= 1.5x compile, inference >= 3x eager.
@@ -51,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hlo_stats  # noqa: E402
 from common import (  # noqa: E402
     ROOT,
     peak_rss_mib,
@@ -62,6 +71,7 @@ from common import (  # noqa: E402
 )
 
 TRAIN_BATCH, INFER_BATCH, INFER_BATCHES = 64, 128, 10
+PROFILE_STEPS = 3  # train steps traced by each side's profiler for the time breakdown
 DT = {"float32": "fp32", "bfloat16": "bf16"}
 TARGETS = {"train_eager": 3.0, "train_compile": 1.5, "infer_eager": 3.0}
 DEFAULT_DATA = Path("/tmp/lead/hw")
@@ -255,6 +265,19 @@ def jax_dtype(cfg, job, batches, work: Path) -> dict:
         jax.block_until_ready(o)
 
     infer_s, infer_times = timed(run_infer, job["repeats"])
+    train_hlo, infer_hlo = compiled.as_text(), fcomp.as_text()
+    with tempfile.TemporaryDirectory(prefix="jax_trace_") as trace:
+        with jax.profiler.trace(trace):
+            for b in tb[:PROFILE_STEPS]:
+                state, m = compiled(state, b, rng)
+                jax.block_until_ready(m)
+        train_profile = hlo_stats.trace_breakdown(trace, hlo_stats.op_kinds(train_hlo),
+                                                  PROFILE_STEPS)
+    with tempfile.TemporaryDirectory(prefix="jax_trace_") as trace:
+        with jax.profiler.trace(trace):
+            for b in ib:  # the state after the traced train steps (the old one is donated)
+                jax.block_until_ready(fcomp(state["params"], state["rest"], b))
+        infer_profile = hlo_stats.trace_breakdown(trace, hlo_stats.op_kinds(infer_hlo), 1)
     buffers = None
     if mem is not None:
         buffers = (mem.argument_size_in_bytes + mem.output_size_in_bytes
@@ -262,8 +285,11 @@ def jax_dtype(cfg, job, batches, work: Path) -> dict:
     return {"train_samples_s": len(tb) * TRAIN_BATCH / train_s, "train_times": train_times,
             "infer_s": infer_s, "infer_times": infer_times, "first_loss": first_loss,
             "compile_train_s": train_compile, "compile_infer_s": infer_compile,
-            "train_flops": float(cost.get("flops", float("nan"))),
-            "infer_flops_per_batch": float(fcost.get("flops", float("nan"))),
+            "train_flops": hlo_stats.dot_flops(train_hlo),
+            "infer_flops_per_batch": hlo_stats.dot_flops(infer_hlo),
+            "xla_cost_train_flops": float(cost.get("flops", float("nan"))),
+            "xla_cost_infer_flops": float(fcost.get("flops", float("nan"))),
+            "train_profile_ms": train_profile, "infer_profile_ms": infer_profile,
             "train_peak_rss_mib": train_peak, "xla_train_buffers_mib": buffers}
 
 
@@ -329,6 +355,13 @@ def torch_worker(work: Path, out: Path, threads: int) -> None:
 
             train_s, train_times = timed(run_train, job["repeats"])
             train_peak = peak_rss_mib() - rss0
+            profile = None
+            infer_profile = None
+            if mode == "eager":  # compiled graphs run inductor kernels, not these aten ops
+                profile = torch_profile(train_step, tensors["train"][:PROFILE_STEPS])
+                with torch.no_grad():
+                    infer_profile = torch_profile(fwd, tensors["infer"])
+                infer_profile = {k: v * len(tensors["infer"]) for k, v in infer_profile.items()}
 
             def run_infer(fwd=fwd):
                 with torch.no_grad():
@@ -346,9 +379,38 @@ def torch_worker(work: Path, out: Path, threads: int) -> None:
                 "train_times": train_times, "infer_s": infer_s, "infer_times": infer_times,
                 "first_loss": first_loss, "compile_train_s": first_s - warm_s,
                 "compile_infer_s": infer_first - infer_s / INFER_BATCHES,
-                "train_peak_rss_mib": train_peak}
+                "train_peak_rss_mib": train_peak, "train_profile_ms": profile,
+                "infer_profile_ms": infer_profile}
     res["matmul"] = torch_rates(repeats=5)
     out.write_text(json.dumps(res))
+
+
+# aten ops by kind (self CPU time): the GEMM kernels, the fused oneDNN LSTM layers (their
+# gate GEMMs with the cell's elementwise work) and the fused SDPA attention kernels.
+TORCH_KINDS = {
+    "matmul": ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm",
+               "aten::mkldnn_convolution", "aten::convolution_backward"),
+    "lstm (oneDNN, cell included)": ("aten::mkldnn_rnn_layer",
+                                     "aten::mkldnn_rnn_layer_backward"),
+    "attention (SDPA kernel)": ("aten::_scaled_dot_product_flash_attention_for_cpu",
+                                "aten::_scaled_dot_product_flash_attention_for_cpu_backward"),
+}
+
+
+def torch_profile(fn, batches) -> dict[str, float]:
+    """ms per call of fn (a train step or a forward) in each kind of TORCH_KINDS, the rest
+    as "other" (self times of the aten ops; Python between them is not counted)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for b in batches:
+            fn(b)
+    kind_of = {op: kind for kind, ops in TORCH_KINDS.items() for op in ops}
+    out: dict[str, float] = {}
+    for ev in prof.key_averages():
+        kind = kind_of.get(ev.key, "other")
+        out[kind] = out.get(kind, 0.0) + ev.self_cpu_time_total / 1e3 / len(batches)
+    return out
 
 
 # ------------------------------------------------------------------------------ main
@@ -385,8 +447,19 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
                      j["train_samples_s"], "samples/s", None))
         rows.append((f"JAX inference, {INFER_BATCHES} x {INFER_BATCH} ({tag})", j["infer_s"],
                      "s", None))
-        rows.append((f"JAX train FLOP/s as % of its matmul ceiling {ceil_j / 1e9:.0f} GFLOP/s "
-                     f"({tag})",
+        # The profiler slows a step a little (more so on several threads), so its matmul
+        # share, not its milliseconds, is applied to the untraced step time.
+        prof = j.get("train_profile_ms") or {}
+        jax_mm = None
+        if prof.get("matmul"):
+            share = prof["matmul"] / prof["all"]
+            jax_mm = step_s * 1e3 * share
+            rows.append((f"JAX train step in matmul kernels, profiled share ({tag})",
+                         share * 100, "%", None))
+            rows.append((f"JAX train step in matmul kernels, that share of its time ({tag})",
+                         jax_mm, "ms", None))
+        rows.append((f"JAX train matmul FLOP/s as % of its matmul ceiling "
+                     f"{ceil_j / 1e9:.0f} GFLOP/s ({tag})",
                      j["train_flops"] / step_s / ceil_j * 100, "%", None))
         for mode, tm in tr["dtypes"].get(dtype, {}).items():
             name = "torch eager" if mode == "eager" else "torch.compile"
@@ -395,7 +468,27 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
             rows.append((f"{name} inference, {INFER_BATCHES} x {INFER_BATCH} ({tag})",
                          tm["infer_s"], "s", None))
             tstep = TRAIN_BATCH / tm["train_samples_s"]
-            rows.append((f"{name} train FLOP/s as % of its matmul ceiling "
+            tprof = tm.get("train_profile_ms") or {}
+            for kind, ms in sorted(tprof.items()):
+                rows.append((f"{name} train step in {kind}, profiled ({tag})", ms, "ms", None))
+            iprof = j.get("infer_profile_ms") or {}
+            if iprof.get("matmul") and mode == "eager":
+                jinf = j["infer_s"] * 1e3 * iprof["matmul"] / iprof["all"]
+                rows.append((f"JAX inference (10 x 128) in matmul kernels, profiled share "
+                             f"of its time ({tag})", jinf, "ms", None))
+                for kind, ms in sorted((tm.get("infer_profile_ms") or {}).items()):
+                    rows.append((f"{name} inference (10 x 128) in {kind}, profiled ({tag})",
+                                 ms, "ms", None))
+                rows.append((f"bound on torch eager / JAX inference if every non-matmul JAX "
+                             f"op took no time ({tag})", tm["infer_s"] * 1e3 / jinf, "x",
+                             TARGETS.get("infer_eager")))
+            if jax_mm and mode == "eager":
+                # Amdahl: were every JAX op but its matmuls free, the step would still take
+                # jax_mm; no JAX speed-up of the other ops can pass this ratio.
+                rows.append((f"bound on JAX / {name} training if every non-matmul JAX op "
+                             f"took no time ({tag})", tstep * 1e3 / jax_mm, "x",
+                             TARGETS.get("train_eager")))
+            rows.append((f"{name} train matmul FLOP/s as % of its matmul ceiling "
                          f"{ceil_t / 1e9:.0f} GFLOP/s ({tag})",
                          j["train_flops"] / tstep / ceil_t * 100, "%", None))
             rt = j["train_samples_s"] / tm["train_samples_s"]
@@ -445,10 +538,12 @@ def summarize(raw: dict, source: str, run_args: dict) -> dict:
                                  f"model or data; no timings are reported")
     f32 = first["jax"]["dtypes"].get("float32")
     if f32:
-        rows.append(("XLA FLOPs per train step (batch 64)", f32["train_flops"] / 1e9,
-                     "GFLOP", None))
-        rows.append(("XLA FLOPs per inference batch (128)", f32["infer_flops_per_batch"] / 1e9,
-                     "GFLOP", None))
+        # Every dot of the compiled programs times its loop trip counts (bench/hlo_stats);
+        # XLA's cost analysis counts each scan body once.
+        rows.append(("matmul FLOPs per train step (batch 64), HLO dots x loop trips",
+                     f32["train_flops"] / 1e9, "GFLOP", None))
+        rows.append(("matmul FLOPs per inference batch (128), HLO dots x loop trips",
+                     f32["infer_flops_per_batch"] / 1e9, "GFLOP", None))
     return result(rows, source=source, ratios=ratios, raw=raw, args=run_args,
                   notes=["one run; each side in its own subprocess with the same weights and "
                          "batches; 'N thr' = JAX pinned to N cores vs torch at N threads; "

@@ -55,7 +55,36 @@ def comparison(r: dict) -> list[str]:
                 f" / {fmt(c, 'train_samples_s', 0)} | {tx[0]} | {tx[1]} | {j['infer_s']:.2f} / "
                 f"{fmt(e, 'infer_s', 2)} / {fmt(c, 'infer_s', 2)} | {ix[0]} | {ix[1]} |")
     notes = r.get("notes", [])
-    return lines + [""] + [f"{n}." for n in notes] + [""]
+    return lines + [""] + [f"{n}." for n in notes] + [""] + breakdown(raw)
+
+
+def breakdown(raw: dict) -> list[str]:
+    """Where each side's train step goes (profiled), and the Amdahl bound on JAX / eager
+    were every non-matmul JAX op free (empty for results without profiles)."""
+    lines = []
+    for sides in raw.values():
+        jx, tr = sides["jax"], sides["torch"]
+        for dtype, j in jx["dtypes"].items():
+            jp = j.get("train_profile_ms") or {}
+            tp = (tr["dtypes"].get(dtype, {}).get("eager") or {})
+            tpp = tp.get("train_profile_ms") or {}
+            if not jp.get("matmul") or not tpp:
+                continue
+            step = 64 / tp["train_samples_s"] * 1e3
+            jstep = 64 / j["train_samples_s"] * 1e3
+            jmm = jstep * jp["matmul"] / jp["all"]  # the profiled share of the untraced step
+            kinds = " / ".join(f"{k} {v:.0f}" for k, v in sorted(tpp.items()))
+            lines.append(f"| {dtype} | JAX {jx.get('cores', '?')}, torch "
+                         f"{tr.get('threads', '?')} | {jstep:.0f}: {jmm:.0f} in matmuls | "
+                         f"{step:.0f}: {kinds} | {step / jmm:.2f} |")
+    if not lines:
+        return []
+    head = ["Where the training step goes (ms per step of 64; each side's profiler gives "
+            "the shares, `train_profile_ms`; the bound is eager's step time over JAX's time "
+            "in matmuls: the JAX / eager ratio were every other JAX op free):", "",
+            "| dtype | cores / threads | JAX step: in matmuls | torch eager step: by kind | "
+            "bound on JAX / eager |", "|---|---|---|---|---|"]
+    return head + lines + [""]
 
 
 def rows_table(r: dict) -> list[str]:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from cotdrive_jax.model.layers import LSTM, MLP, Dense, fan_in_uniform, mm
+from cotdrive_jax.model.layers import LSTM, MLP, Dense, elu, fan_in_uniform, mm
 
 
 def mode_onehots(num_lat: int, num_lon: int) -> jax.Array:
@@ -65,7 +65,7 @@ class TrajectoryDecoder(nnx.Module):
         # the swapped axes has one.)
         f = jnp.swapaxes(mm(jnp.swapaxes(f_c, 1, 2), self.time_w[...], self.dtype), 1, 2)
         f = f + self.time_b[...]
-        f = jax.nn.elu(self.time_feat(jax.nn.elu(f)))
+        f = elu(self.time_feat(elu(f)))
         b, t, _ = f.shape
         if self.multi:
             f = jnp.concatenate([f, jnp.broadcast_to(cond[:, None], (b, t, cond.shape[-1]))],
@@ -79,7 +79,7 @@ class TrajectoryDecoder(nnx.Module):
             per_mode = mm(mode_onehots(self.num_lat, self.num_lon), self.mode_w[...],
                           self.dtype)  # (M, width)
         if self.kind == "mlp":
-            hs = jax.nn.elu(shared[:, None] if per_mode is None
+            hs = elu(shared[:, None] if per_mode is None
                             else shared[:, None] + per_mode[None, :, None])
         else:
             hs = self.lstm.scan(shared, per_mode)[0]

@@ -34,6 +34,7 @@ from cotdrive_jax.model.layers import (
     MLP,
     Dense,
     TransformerLayer,
+    elu,
     fan_in_uniform,
     mm,
     uniform_init,
@@ -72,7 +73,7 @@ class TCN(nnx.Module):
         self.dtype = jnp.dtype(dtype)
 
     def __call__(self, x, valid):
-        y = jax.nn.elu(self.inp(x))  # (B, H, c)
+        y = elu(self.inp(x))  # (B, H, c)
         h = y.shape[1]
         for d, w, bias in zip(self.dilations, self.conv_w, self.conv_b, strict=True):
             w = w[...]
@@ -80,7 +81,7 @@ class TCN(nnx.Module):
             # Causal: output t sees inputs t - j*d, j = 0..k-1 (tap j reads the shifted copy).
             z = sum(mm(pad[:, (self.kernel_size - 1 - j) * d:(self.kernel_size - 1 - j) * d + h],
                        w[j], self.dtype) for j in range(self.kernel_size))
-            y = y + jax.nn.elu(z + bias[...])
+            y = y + elu(z + bias[...])
         return self.head(y[:, -1])
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from flax import nnx
 
 from cotdrive_jax.model.inputs import input_dim
-from cotdrive_jax.model.layers import LSTM, MLP, Dense
+from cotdrive_jax.model.layers import LSTM, MLP, Dense, elu
 
 
 def text_inputs(texts: Sequence[str | None], encoder, *, batch_size: int = 64) -> dict:
@@ -77,7 +77,7 @@ class LanguageEncoder(nnx.Module):
 
     def __call__(self, target_x, text_feat=None, text_valid=None):
         """target_x (B, H, input_dim) -> F_s (B, D) or None, F_t, F_m (B, H, hidden)."""
-        f_t, _ = self.lstm(jax.nn.elu(self.embed(target_x)))
+        f_t, _ = self.lstm(elu(self.embed(target_x)))
         if not self.use_language:
             return None, f_t, self.fuse(f_t)
         s = self.text_norm(text_feat) * text_valid[:, None]

@@ -31,6 +31,13 @@ def mm(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
     return y.reshape(*lead, w.shape[-1])
 
 
+def elu(x: jax.Array) -> jax.Array:
+    """ELU (alpha 1) as exp(min(x, 0)) - 1 below zero: XLA:CPU vectorises exp but not
+    expm1 (jax.nn.elu), which made the ELUs ~2x slower (measured: a (9216, 128) ELU
+    fwd+bwd 1.66 -> 0.79 ms). Differs from expm1 by <= 9e-8 absolute."""
+    return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
+
+
 def fan_in_uniform(key, shape, dtype=F32):
     """Variance 1/fan_in (fan_in = prod(shape[:-1])), uniform on +-sqrt(3/fan_in) as torch's
     Linear does."""
@@ -87,7 +94,7 @@ class MLP(nnx.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < n - 1 or self.final_act:
-                x = jax.nn.elu(x)
+                x = elu(x)
         return x
 
 
