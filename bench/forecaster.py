@@ -10,7 +10,8 @@ thread settings and memory peaks are its own:
 - JAX: pinned to as many cores as torch has threads (XLA sizes its pool from that);
 - torch: OMP_WAIT_POLICY=PASSIVE at 2 threads and at 1 thread (DESIGN.md 9: never only
   the spin-waiting default), `torch.set_num_threads`, eager and `torch.compile` (default
-  mode, inductor; compile time reported).
+  mode, inductor, with Dynamo's allow_rnn so that nn.LSTM is traced into the one graph
+  instead of breaking it 11 times; compile time reported).
 For fp32 and bf16 (JAX: bf16 matmuls, f32 params, as model.layers; torch: the twin built
 with dtype=bfloat16, i.e. CPU autocast to bf16), each worker measures:
 - training samples/s at batch 64: forward, stage-2 loss, backward, global-norm clip 10,
@@ -325,6 +326,11 @@ def torch_worker(work: Path, out: Path, threads: int) -> None:
 
             fwd = model
             if mode == "compile":
+                # allow_rnn: Dynamo traces nn.LSTM instead of breaking the graph at each
+                # of the model's 11 LSTMs (one graph, no breaks; its own hint says so).
+                import torch._dynamo
+
+                torch._dynamo.config.allow_rnn = True
                 loss_fn = torch.compile(loss_fn)
                 fwd = torch.compile(model)
             count = [0]
@@ -548,8 +554,8 @@ def summarize(raw: dict, source: str, run_args: dict) -> dict:
                   notes=["one run; each side in its own subprocess with the same weights and "
                          "batches; 'N thr' = JAX pinned to N cores vs torch at N threads; "
                          "torch always OMP_WAIT_POLICY=PASSIVE; torch.compile = default mode "
-                         "(inductor); ratios > 1 mean JAX is faster; inference ratio = torch "
-                         "seconds / JAX seconds"])
+                         "(inductor), Dynamo allow_rnn (one graph); ratios > 1 mean JAX is "
+                         "faster; inference ratio = torch seconds / JAX seconds"])
 
 
 def main(argv=None) -> None:
