@@ -5,8 +5,8 @@
 #   bench/run_all.sh [--quick]
 #
 # Keeps going when one benchmark fails, and says which at the end (exit status 1 then).
-# --quick: smoke sizes, results to a temp folder, README untouched. The full run takes
-# about 40-60 minutes on this 2-vCPU machine (lm_generate and forecaster dominate).
+# --quick: smoke sizes, results to a temp folder, README untouched. The full run took
+# 31 minutes on this 2-vCPU machine, idle (2026-12-14; forecaster 19 of them).
 set -u
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1
