@@ -364,10 +364,10 @@ def torch_worker(work: Path, out: Path, threads: int) -> None:
             profile = None
             infer_profile = None
             if mode == "eager":  # compiled graphs run inductor kernels, not these aten ops
-                profile = torch_profile(train_step, tensors["train"][:PROFILE_STEPS])
-                with torch.no_grad():
-                    infer_profile = torch_profile(fwd, tensors["infer"])
-                infer_profile = {k: v * len(tensors["infer"]) for k, v in infer_profile.items()}
+                profile = torch_profile(train_step, tensors["train"][:PROFILE_STEPS],
+                                        runs=PROFILE_STEPS)
+                with torch.no_grad():  # all 10 batches: one inference run
+                    infer_profile = torch_profile(fwd, tensors["infer"], runs=1)
 
             def run_infer(fwd=fwd):
                 with torch.no_grad():
@@ -403,9 +403,10 @@ TORCH_KINDS = {
 }
 
 
-def torch_profile(fn, batches) -> dict[str, float]:
-    """ms per call of fn (a train step or a forward) in each kind of TORCH_KINDS, the rest
-    as "other" (self times of the aten ops; Python between them is not counted)."""
+def torch_profile(fn, batches, *, runs: int) -> dict[str, float]:
+    """ms per run (fn over `batches` makes `runs` runs, as hlo_stats.trace_breakdown counts
+    them) in each kind of TORCH_KINDS, the rest as "other" (self times of the aten ops;
+    Python between them is not counted)."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -415,7 +416,7 @@ def torch_profile(fn, batches) -> dict[str, float]:
     out: dict[str, float] = {}
     for ev in prof.key_averages():
         kind = kind_of.get(ev.key, "other")
-        out[kind] = out.get(kind, 0.0) + ev.self_cpu_time_total / 1e3 / len(batches)
+        out[kind] = out.get(kind, 0.0) + ev.self_cpu_time_total / 1e3 / runs
     return out
 
 
@@ -453,15 +454,12 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
                      j["train_samples_s"], "samples/s", None))
         rows.append((f"JAX inference, {INFER_BATCHES} x {INFER_BATCH} ({tag})", j["infer_s"],
                      "s", None))
-        # The profiler slows a step a little (more so on several threads), so its matmul
-        # share, not its milliseconds, is applied to the untraced step time.
         prof = j.get("train_profile_ms") or {}
         jax_mm = None
         if prof.get("matmul"):
-            share = prof["matmul"] / prof["all"]
-            jax_mm = step_s * 1e3 * share
+            jax_mm = hlo_stats.matmul_ms(step_s * 1e3, prof)
             rows.append((f"JAX train step in matmul kernels, profiled share ({tag})",
-                         share * 100, "%", None))
+                         prof["matmul"] / prof["all"] * 100, "%", None))
             rows.append((f"JAX train step in matmul kernels, that share of its time ({tag})",
                          jax_mm, "ms", None))
         rows.append((f"JAX train matmul FLOP/s as % of its matmul ceiling "
@@ -479,7 +477,7 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
                 rows.append((f"{name} train step in {kind}, profiled ({tag})", ms, "ms", None))
             iprof = j.get("infer_profile_ms") or {}
             if iprof.get("matmul") and mode == "eager":
-                jinf = j["infer_s"] * 1e3 * iprof["matmul"] / iprof["all"]
+                jinf = hlo_stats.matmul_ms(j["infer_s"] * 1e3, iprof)
                 rows.append((f"JAX inference (10 x 128) in matmul kernels, profiled share "
                              f"of its time ({tag})", jinf, "ms", None))
                 for kind, ms in sorted((tm.get("infer_profile_ms") or {}).items()):

@@ -9,7 +9,8 @@
   one, e.g. XLA:CPU's YNNPACK dot fusions), "while" (a loop: its body's ops are traced
   on their own), or the opcode ("fusion", "copy", ...).
 - `trace_breakdown(trace_dir, kinds, runs)`: milliseconds per run in each kind, from the
-  `*.trace.json.gz` that `jax.profiler.trace` writes (XLA:CPU traces every thunk).
+  `*.trace.json.gz` that `jax.profiler.trace` writes (XLA:CPU traces every thunk);
+  `matmul_ms(untraced_ms, profile)` applies its matmul share to an untraced time.
 """
 
 from __future__ import annotations
@@ -68,9 +69,9 @@ def multiplicity(comps: dict, order: list[str]) -> dict[str, int]:
         for _, op, _, rest in comps[c]["instrs"]:
             trip = _TRIP.search(rest)
             for kind, callee in _CALLEE.findall(rest):
+                # A loop body runs trip-count times; with no known trip count it is counted
+                # once, as XLA's cost analysis does.
                 n = int(trip.group(1)) if (op == "while" and kind == "body" and trip) else 1
-                if op == "while" and kind == "body" and not trip:
-                    n = 1  # unknown trip count: counted once, as XLA's cost analysis does
                 mult[callee] += mult[c] * n
     return mult
 
@@ -137,3 +138,9 @@ def _union_us(spans: list) -> float:
             total += b - max(a, end)
             end = b
     return total
+
+
+def matmul_ms(untraced_ms: float, profile: dict[str, float]) -> float:
+    """The untraced run's ms in matmuls: the profiler slows a run a little (more so on
+    several threads), so its matmul share, not its milliseconds, is what carries over."""
+    return untraced_ms * profile["matmul"] / profile["all"]

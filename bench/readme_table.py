@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from forecaster import TRAIN_BATCH  # noqa: E402
+from hlo_stats import matmul_ms  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- perf:start -->", "<!-- perf:end -->"
@@ -70,9 +75,9 @@ def breakdown(raw: dict) -> list[str]:
             tpp = tp.get("train_profile_ms") or {}
             if not jp.get("matmul") or not tpp:
                 continue
-            step = 64 / tp["train_samples_s"] * 1e3
-            jstep = 64 / j["train_samples_s"] * 1e3
-            jmm = jstep * jp["matmul"] / jp["all"]  # the profiled share of the untraced step
+            step = TRAIN_BATCH / tp["train_samples_s"] * 1e3
+            jstep = TRAIN_BATCH / j["train_samples_s"] * 1e3
+            jmm = matmul_ms(jstep, jp)
             kinds = " / ".join(f"{k} {v:.0f}" for k, v in sorted(tpp.items()))
             lines.append(f"| {dtype} | JAX {jx.get('cores', '?')}, torch "
                          f"{tr.get('threads', '?')} | {jstep:.0f}: {jmm:.0f} in matmuls | "

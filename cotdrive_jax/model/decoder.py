@@ -80,7 +80,7 @@ class TrajectoryDecoder(nnx.Module):
                           self.dtype)  # (M, width)
         if self.kind == "mlp":
             hs = elu(shared[:, None] if per_mode is None
-                            else shared[:, None] + per_mode[None, :, None])
+                     else shared[:, None] + per_mode[None, :, None])
         else:
             hs = self.lstm.scan(shared, per_mode)[0]
             hs = hs[:, None] if per_mode is None else hs
