@@ -55,7 +55,9 @@ def get_config(arg: str | None = None) -> ConfigDict:
     c.train.b1 = 0.9
     c.train.b2 = 0.999
     c.train.eps = 1e-8
-    c.train.dtype = "bfloat16"  # compute dtype; parameters stay float32
+    # Compute dtype; parameters stay float32. "auto": bf16 (the paper's) where the machine
+    # has native bf16, float32 where bf16 would be emulated (cotdrive_jax.dtypes).
+    c.train.dtype = "auto"
     c.train.remat = True  # recompute each layer in the backward pass (memory)
     c.train.loss_chunk = 256  # positions per output-head chunk (memory)
     c.train.seed = 0
@@ -81,11 +83,15 @@ def get_config(arg: str | None = None) -> ConfigDict:
         c.train.ckpt_every = 2
         c.train.eval_at_start = True
     if a.main_job:
-        c.data.limit, c.data.val_limit = 16, 4
+        c.data.limit, c.data.val_limit = 6, 2  # one epoch of batch-1 steps, then val
         c.data.answer_only = True
         c.data.sort_window = 2
-        c.train.batch_size = 2
-        c.train.max_steps = 8
+        # Batch 1 and three length buckets: a step costs ~24 us per token in float32 on 2
+        # AVX2 cores (records are 800-1800 tokens) and each bucket compiles once (~27 s),
+        # so one epoch of 6 single-record steps is what the 20-minute main job affords.
+        c.data.buckets = (1024, 1536, 2048)
+        c.train.batch_size = 1
+        c.train.max_steps = 6
         c.train.lr = 3e-4
         c.train.schedule = "constant"
         c.train.ckpt_every = 4

@@ -42,8 +42,10 @@ def size_for_main_job(c):
     m.ensemble = "3"  # MS-LSTM + TCN + attention, one member each
     m.dec_hidden = 32  # the per-mode decoder LSTM dominates the step time
     m.cls_hidden = 16
-    c.train.epochs = 4
-    c.train.restart_epochs = 2
+    # 3 epochs in one cosine cycle: 3.5 min on 2 AVX2 cores in float32 (the whole job's
+    # 20-minute budget on a CPU without native bf16).
+    c.train.epochs = 3
+    c.train.restart_epochs = 3
     c.train.ckpt_every = 1000
     c.train.log_every = 50
     c.eval.val_windows = 1024

@@ -25,7 +25,7 @@ import ml_collections
 ARG_DEFAULTS = {
     "tiny": False,  # small model, few steps: tests and smoke runs
     "ensemble": "",  # model.ensemble override: 0, 1, 2, 3, 3x2, 3x3
-    "bf16": False,  # model.dtype = bfloat16
+    "bf16": False,  # model.dtype = bfloat16 (default: "auto", bf16 where native)
     "epochs": 0,  # train.epochs override (0: the config's own)
 }
 
@@ -167,6 +167,9 @@ def tiny(c: ml_collections.ConfigDict) -> None:
     m.ensemble = "1"
     m.dec_hidden = 16
     m.cls_hidden = 8
+    # float32, not "auto": a tiny run gains nothing from bf16, and its numbers (tests, the
+    # export's 1e-5 parity gate) then agree on every machine; `:tiny,bf16` asks for bf16.
+    m.dtype = "float32"
     c.train.epochs = 2
     c.train.batch_size = 8
     c.train.restart_epochs = 1

@@ -28,6 +28,7 @@ import jax
 import numpy as np
 from flax import nnx
 
+from cotdrive_jax import cli_logging
 from cotdrive_jax import sharding as sharding_lib
 from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.io_utils import write_json
@@ -401,7 +402,7 @@ def main(argv=None) -> None:
     p.add_argument("--windows", default=None, help="score another prepared windows folder")
     p.add_argument("--text", default=None, help="... with this text dataset folder")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     try:
         evaluate(args.workdir, args.split, which=args.checkpoint, batch_size=args.batch_size,
                  figures=args.figures, top_k=args.top_k, windows=args.windows, text=args.text)

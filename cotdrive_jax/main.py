@@ -37,7 +37,16 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax import cli_logging
+from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
+
 log = logging.getLogger("cotdrive_jax.main")
+# Windows annotated and encoded per split by default. Encoding is the job's costliest stage
+# on a CPU without native bf16 (MiniLM ~15 texts/s in float32 on 2 AVX2 cores, every text
+# distinct): 700 per split keep the whole job within 20 minutes there. The forecaster
+# still trains and is tested on every window; windows without an annotation have no
+# language input (text_valid False), and the report gives the annotated fraction.
+TEXT_LIMIT = 700
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
@@ -81,7 +90,8 @@ def picture_stage(workdir: Path, windows: Path, meta: dict) -> Path:
 
 
 def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
-               splits: tuple[str, ...] | None = None) -> Path:
+               splits: tuple[str, ...] | None = None,
+               among: dict[str, list[int]] | None = None) -> Path:
     from cotdrive_jax.data.tasks import SPLITS
     from cotdrive_jax.text.build_dataset import build_text_dataset
 
@@ -89,7 +99,7 @@ def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
     # force: this is the job's own folder; a changed request (teacher version, limit)
     # rebuilds the annotations, and the content-keyed feature cache beside them is kept.
     meta = build_text_dataset(windows=windows, out=out, teacher_name="analytic", cot=cot,
-                              limit=limit, splits=splits or SPLITS, force=True)
+                              limit=limit, splits=splits or SPLITS, force=True, among=among)
     counts = ", ".join(f"{k} {v}" for k, v in meta["counts"].items())
     log.info("text: %s (%s) by %s: %s -> %s", meta["name"], "CoT" if cot else "no CoT",
              meta["request"]["teacher"], counts, out)
@@ -100,8 +110,8 @@ def features_stage(text: Path, *, dtype: str, splits: tuple[str, ...] | None = N
     from cotdrive_jax.text.encoder import load_text_encoder
     from cotdrive_jax.text.features import encode_dataset
 
-    # bf16 by default: 2.5x the fp32 rate here, features within cosine 0.99998 of fp32
-    # (bench/text_encoder.py measures both).
+    # dtype auto: bf16 where it is native (2.5x the fp32 rate there, features within cosine
+    # 0.99998 of fp32), float32 where bf16 would be emulated (bench/text_encoder.py).
     encoder = load_text_encoder(None, pool="max", dtype=dtype)
     paths = encode_dataset(text, encoder=encoder, pool="max", progress=True,
                            **({"splits": splits} if splits else {}))
@@ -122,7 +132,7 @@ def bertscore_stage(out: Path, pred: Path, ref: Path, *, label: str) -> dict:
     else:
         ids, cands, refs, _ = paired_texts(pred=pred, ref=ref, split="test",
                                             skip_unmatched=True)
-        result = bertscore(candidates=cands, references=refs)
+        result = bertscore(candidates=cands, references=refs, progress=True)
         result.update(request=request, ids=ids)
         write_json(out, result)
     log.info("BERTScore %s, %d test windows (%s, layer %d): P %.4f R %.4f F1 %.4f -> %s",
@@ -240,24 +250,30 @@ def student_stage(workdir: Path, text: Path, *, config: str, overrides: list[str
 
 
 def student_text_stage(workdir: Path, windows: Path, student: Path, teacher: Path, *,
-                       limit: int, max_new_tokens: int, batch_size: int, encoder_dtype: str
-                       ) -> tuple[Path, dict]:
+                       limit: int, max_new_tokens: int, batch_size: int, encoder_dtype: str,
+                       dtype: str = "auto") -> tuple[Path, dict]:
     """The student's annotations of `limit` test windows and their text features, in the
     text-dataset layout (lm.annotate). The windows are spread over those the teacher
     annotated (all of them unless --text-limit), so the two can be compared."""
     from cotdrive_jax.lm.annotate import annotate_windows
-    from cotdrive_jax.text.jsonl import read_jsonl
 
     out = workdir / "text" / "highway_student"
-    annotated = [r["index"] for r in read_jsonl(teacher / "test.jsonl")]
+    annotated = annotated_indices(teacher, "test")
     meta = annotate_windows(student=student, windows=windows, out=out, splits=("test",),
                             limit=limit, batch_size=batch_size, max_new_tokens=max_new_tokens,
-                            dtype="bfloat16", force=True, among={"test": annotated})
+                            dtype=dtype, force=True, among={"test": annotated})
     parsed = meta["counts"]["test"] - meta["failed"].get("test", 0)
     log.info("student text: %d test windows, %d parse as annotations, %s annotations/s -> %s",
              meta["counts"]["test"], parsed, meta["annotations_per_s"], out)
     features_stage(out, dtype=encoder_dtype, splits=("test",))
     return out, meta
+
+
+def annotated_indices(text: Path, split: str) -> list[int]:
+    """Window indices of a text dataset's `split` records."""
+    from cotdrive_jax.text.jsonl import read_jsonl
+
+    return [r["index"] for r in read_jsonl(text / f"{split}.jsonl")]
 
 
 def text_sources_stage(train_dir: Path, *, teacher: Path, student: Path) -> dict:
@@ -273,11 +289,15 @@ def main(argv=None) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes recorded")
     p.add_argument("--lanes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--text-limit", type=int, default=None,
-                   help="annotate and encode at most N windows per split (default: all)")
+    p.add_argument("--text-limit", type=int, default=TEXT_LIMIT,
+                   help=f"annotate and encode N windows per split, spread over it (default "
+                        f"{TEXT_LIMIT}: the 2-core budget; 0 = every window)")
     p.add_argument("--ablation-windows", type=int, default=300,
                    help="test windows annotated without CoT for the BERTScore comparison")
-    p.add_argument("--encoder-dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    p.add_argument("--encoder-dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="text encoder dtype (auto: bf16 where the machine has native bf16)")
+    p.add_argument("--student-dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="the student's annotation dtype (auto: as --encoder-dtype)")
     p.add_argument("--config", default=str(CONFIGS / "sumo_highway.py"),
                    help="forecaster config file[:args] (default configs/sumo_highway.py)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -287,23 +307,25 @@ def main(argv=None) -> None:
                         "configs/student_smollm2.py)")
     p.add_argument("--student-set", action="append", default=[], metavar="KEY=VALUE",
                    help="student config override, e.g. --student-set train.max_steps=4")
-    p.add_argument("--student-windows", type=int, default=16,
-                   help="test windows the student annotates (spread over the split; 16 "
-                        "= one batch, the paper's 16-scene measure)")
+    p.add_argument("--student-windows", type=int, default=8,
+                   help="test windows the student annotates (spread over those the teacher "
+                        "annotated; 16 at --student-batch-size 16 is the paper's 16-scene "
+                        "measure, ~2x the time of the default on a 2-core CPU)")
     p.add_argument("--student-max-new-tokens", type=int, default=300,
                    help="generation budget per annotation (teacher answers: ~230-260 tokens)")
-    p.add_argument("--student-batch-size", type=int, default=16)
+    p.add_argument("--student-batch-size", type=int, default=8)
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     workdir = Path(args.workdir)
     t0 = time.perf_counter()
     scenes = simulate_stage(workdir, minutes=args.minutes, seed=args.seed, lanes=args.lanes)
     windows, meta = windows_stage(workdir, scenes, seed=args.seed)
     png = picture_stage(workdir, windows, meta)
-    text = text_stage(workdir, windows, cot=True, limit=args.text_limit)
+    text = text_stage(workdir, windows, cot=True, limit=args.text_limit or None)
     features_stage(text, dtype=args.encoder_dtype)
+    # The no-CoT ablation annotates windows the CoT teacher annotated, so all of them pair.
     nocot = text_stage(workdir, windows, cot=False, limit=args.ablation_windows,
-                       splits=("test",))
+                       splits=("test",), among={"test": annotated_indices(text, "test")})
     score = bertscore_stage(workdir / "text" / "bertscore_nocot_vs_cot.json", nocot, text,
                             label="no-CoT vs CoT annotations")
     train_dir, _ = train_stage(workdir, windows, text, config=args.config, overrides=args.set)
@@ -313,7 +335,7 @@ def main(argv=None) -> None:
     student_text, smeta = student_text_stage(
         workdir, windows, student, text, limit=args.student_windows,
         max_new_tokens=args.student_max_new_tokens, batch_size=args.student_batch_size,
-        encoder_dtype=args.encoder_dtype)
+        encoder_dtype=args.encoder_dtype, dtype=args.student_dtype)
     sscore = bertscore_stage(workdir / "text" / "bertscore_student_vs_teacher.json",
                              student_text, text, label="student vs teacher annotations")
     sources = text_sources_stage(train_dir, teacher=text, student=student_text)

@@ -55,8 +55,10 @@ import numpy as np
 import optax
 from flax import nnx
 
+from cotdrive_jax import cli_logging
 from cotdrive_jax import sharding as sharding_lib
 from cotdrive_jax.data import forecast_inputs, pipeline
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import atomic_path, write_json
 
 log = logging.getLogger("cotdrive_jax.train")
@@ -138,6 +140,7 @@ def resolve_config(config, task, text_dim: int) -> ml_collections.ConfigDict:
     c.model.fut_steps = task.fut_steps
     c.model.num_agents = 1 + task.max_neighbours
     c.model.text_dim = int(text_dim)
+    c.model.dtype = resolve_dtype(c.model.dtype, what="forecaster")
     if "num_features" in c.model:
         c.model.num_features = forecast_inputs.tasks_lib.NUM_FEATURES
     return c
@@ -470,8 +473,7 @@ def quiet_libraries() -> None:
 
     absl_logging.set_verbosity(absl_logging.WARNING)
     logging.getLogger("absl").setLevel(logging.WARNING)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s",
-                        force=True)
+    cli_logging.setup(force=True)
     for name in ("orbax", "jax._src.xla_bridge"):
         logging.getLogger(name).setLevel(logging.WARNING)
 

@@ -183,3 +183,36 @@ def test_decode_loop_never_writes_past_its_cache():
     assert gen.cache_plan(40, 20) == (40, 20)  # bucket 64 + 32 > max_cache: exact sizes
     with pytest.raises(ValueError, match="need 65 cache slots, max_cache=64"):
         gen.cache_plan(60, 5)
+
+
+def test_progress_bar_moves_with_every_decode_step(monkeypatch):
+    """progress=True: one bar per batch, advanced from inside the jitted decode loop, with
+    the same tokens and no recompilation."""
+    import cotdrive_jax.lm.generate as G
+
+    bars = []
+
+    class Bar:
+        def __init__(self, total, **kw):
+            self.total, self.n, self.updates, self.closed = total, 0, [], False
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+            self.updates.append(self.n)
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(G, "tqdm", Bar)
+    model, _ = load_hf(tiny_hf("llama"))
+    gen = Generator(model, pad_id=0, eos_ids=[], batch_size=2)
+    plain = gen.generate(PROMPTS, max_new_tokens=N_NEW)
+    traces = dict(gen.traces)
+    shown = gen.generate(PROMPTS, max_new_tokens=N_NEW, progress=True)
+    assert shown == plain and gen.traces == traces
+    assert len(bars) == 4 and all(b.closed for b in bars)  # prefill, decode per batch
+    for prefill, decode in zip(bars[::2], bars[1::2], strict=True):
+        assert prefill.total >= 1 and prefill.n == prefill.total  # a tick per micro-batch
+        assert decode.total == N_NEW  # a tick per step after the first token, in order
+        assert decode.updates == list(range(1, N_NEW))

@@ -110,7 +110,10 @@ def test_text_stages(workdir):
     rows = [r["index"] for r in recs]
     assert np.isfinite(features[rows]).all()
     score = json.loads((workdir / "text" / "bertscore_nocot_vs_cot.json").read_text())
-    assert 0 < score["pairs"] <= 6 and 0.3 < score["f1"] <= 1.0
+    # The ablation annotates windows the CoT teacher annotated: every one of them pairs.
+    nocot = [r["index"] for r in read_jsonl(workdir / "text" / "highway_nocot" / "test.jsonl")]
+    assert len(nocot) == 6 and set(nocot) <= set(rows)
+    assert score["pairs"] == 6 and 0.3 < score["f1"] <= 1.0
 
 
 def test_forecaster_trained_and_evaluated(workdir):

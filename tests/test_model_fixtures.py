@@ -13,6 +13,7 @@ B, A, H, T, D = 4, 3, 4, 3, 8
 
 def tiny_config(**overrides):
     cfg = model_config()
+    cfg.dtype = "float32"  # parity tests compare float32; bf16 tests ask for it
     cfg.update(hist_steps=H, fut_steps=T, num_agents=A, text_dim=D, hidden=16, heads=2,
                cross_heads=2, interaction_layers=1, ffn_mult=2, cls_hidden=8, cls_heads=2,
                dec_hidden=16, mslstm_scales=(1, 2), tcn_dilations=(1, 2), ensemble="3x2")

@@ -225,7 +225,7 @@ class _FakeEncoder:
         self.dim = dim
         self.calls = []
 
-    def encode(self, texts, *, batch_size=64):
+    def encode(self, texts, *, batch_size=64, on_batch=None):
         self.calls.append(list(texts))
         out = [np.random.default_rng(abs(hash(t)) % 2**32).normal(size=self.dim) for t in texts]
         return np.asarray(out, np.float32).reshape(len(texts), self.dim)

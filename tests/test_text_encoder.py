@@ -77,6 +77,12 @@ def make_tiny_distilbert(folder: Path, *, seed: int = 0) -> Path:
     return folder
 
 
+def load_f32(*args, **kw) -> E.TextEncoder:
+    """load_text_encoder pinned to float32 (the default "auto" is bf16 on a CPU with native
+    bf16): these tests compare with transformers' fp32 model; bf16 tests ask for it."""
+    return E.load_text_encoder(*args, **{"dtype": "float32", **kw})
+
+
 @pytest.fixture(scope="module")
 def tiny_bert(tmp_path_factory) -> Path:
     return make_tiny_bert(tmp_path_factory.mktemp("tiny_bert"))
@@ -89,7 +95,7 @@ def tiny_distilbert(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def minilm() -> E.TextEncoder:
-    return E.load_text_encoder()
+    return load_f32()
 
 
 def torch_batch(folder: Path, texts):
@@ -141,12 +147,12 @@ def test_shipped_minilm_matches_torch(minilm):
 @pytest.mark.parametrize("act", ["gelu", "gelu_new", "relu"])
 def test_tiny_bert_matches_torch(tmp_path, act):
     folder = make_tiny_bert(tmp_path, act=act, seed=1)
-    check_against_torch(folder, E.load_text_encoder(folder, pool="mean"))
+    check_against_torch(folder, load_f32(folder, pool="mean"))
 
 
 def test_tiny_distilbert_matches_torch(tiny_distilbert):
     assert read_config(tiny_distilbert).type_vocab_size == 0
-    check_against_torch(tiny_distilbert, E.load_text_encoder(tiny_distilbert))
+    check_against_torch(tiny_distilbert, load_f32(tiny_distilbert))
 
 
 def test_all_hidden_states_match_torch(tiny_bert):
@@ -184,7 +190,7 @@ def test_prefixed_checkpoint_with_heads_and_shards(tmp_path):
     with torch.no_grad():
         ref = ref_model(input_ids=batch["input_ids"],
                         attention_mask=batch["attention_mask"]).last_hidden_state.numpy()
-    enc = E.load_text_encoder(folder)
+    enc = load_f32(folder)
     valid = batch["attention_mask"].numpy().astype(bool)
     ours = enc.forward(batch["input_ids"].numpy(), batch["attention_mask"].numpy())
     assert np.abs(ours[valid] - ref[valid]).max() < TOL
@@ -247,24 +253,24 @@ def test_unknown_model_type_and_missing_files(bert_copy, tmp_path):
     cfg = json.loads((bert_copy / "config.json").read_text())
     (bert_copy / "config.json").write_text(json.dumps({**cfg, "model_type": "roberta"}))
     with pytest.raises(ValueError, match=r"config\.json: model_type='roberta' is not supported"):
-        E.load_text_encoder(bert_copy)
+        load_f32(bert_copy)
     with pytest.raises(FileNotFoundError, match="encoder folder not found"):
-        E.load_text_encoder(tmp_path / "nowhere")
+        load_f32(tmp_path / "nowhere")
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        E.load_text_encoder(tmp_path / "empty")
+        load_f32(tmp_path / "empty")
     (bert_copy / "config.json").write_text(json.dumps(cfg))
     (bert_copy / "model.safetensors").unlink()
     with pytest.raises(FileNotFoundError, match="neither model.safetensors"):
-        E.load_text_encoder(bert_copy)
+        load_f32(bert_copy)
 
 
 def test_bad_arguments(tiny_bert):
     with pytest.raises(ValueError, match="pool="):
-        E.load_text_encoder(tiny_bert, pool="cls")
-    with pytest.raises(ValueError, match="dtype="):
-        E.load_text_encoder(tiny_bert, dtype="float16")
-    enc = E.load_text_encoder(tiny_bert)
+        load_f32(tiny_bert, pool="cls")
+    with pytest.raises(ValueError, match="text encoder: dtype 'float16'"):
+        load_f32(tiny_bert, dtype="float16")
+    enc = load_f32(tiny_bert)
     with pytest.raises(TypeError, match="not one string"):
         enc.encode("a single string")
     with pytest.raises(TypeError, match=r"texts\[1\] is NoneType"):
@@ -274,7 +280,7 @@ def test_bad_arguments(tiny_bert):
 
 # -------------------------------------------------------------- bucketing and batching
 def test_one_compilation_per_bucket_and_order_restored(tiny_bert):
-    enc = E.load_text_encoder(tiny_bert, buckets=(16, 32))
+    enc = load_f32(tiny_bert, buckets=(16, 32))
     assert enc.buckets == (16, 32, 64)  # capped at, and ending in, the model maximum
     words = "the target car keeps lane ".split()
     texts = [" ".join(words[: 1 + i % 5] * (1 + i % 7)) for i in range(37)]
@@ -295,7 +301,7 @@ def test_one_compilation_per_bucket_and_order_restored(tiny_bert):
 
 
 def test_truncation_at_model_maximum(tiny_bert, caplog):
-    enc = E.load_text_encoder(tiny_bert)
+    enc = load_f32(tiny_bert)
     long = "the target car " * 50
     ids = enc.tokenize(["short", long])
     assert len(ids[1]) == enc.max_length == 64
@@ -308,13 +314,29 @@ def test_truncation_at_model_maximum(tiny_bert, caplog):
 
 
 def test_bfloat16_close_to_float32(tiny_bert):
-    f32 = E.load_text_encoder(tiny_bert).encode(TEXTS)
-    enc16 = E.load_text_encoder(tiny_bert, dtype="bfloat16")
+    f32 = load_f32(tiny_bert).encode(TEXTS)
+    enc16 = load_f32(tiny_bert, dtype="bfloat16")
     assert enc16.model_id.endswith("+bf16")
     b16 = enc16.encode(TEXTS)
     cos = (f32 * b16).sum(1) / np.linalg.norm(f32, axis=1) / np.linalg.norm(b16, axis=1)
     assert cos.min() > 0.999
     assert not np.array_equal(f32, b16)  # it really ran in bf16
+
+
+@pytest.mark.parametrize("flags,want", [("avx2 fma", "float32"),
+                                        ("avx2 avx512_bf16 amx_bf16", "bfloat16")])
+def test_auto_dtype_follows_the_cpu(tiny_bert, monkeypatch, flags, want):
+    """The default "auto": bf16 (and its own feature cache key) only on native-bf16 CPUs."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("auto is bf16 on every accelerator")
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    monkeypatch.setenv("COTDRIVE_CPU_FLAGS", flags)
+    enc = E.load_text_encoder(tiny_bert)
+    assert enc.dtype == want
+    assert enc.model_id.endswith("+bf16") == (want == "bfloat16")
 
 
 def test_model_id_tracks_weights(tiny_bert, bert_copy):

@@ -25,11 +25,14 @@ class FakeEncoder:
         seed = int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
         return np.random.default_rng(seed).normal(size=self.hidden_size).astype(np.float32)
 
-    def encode(self, texts, *, batch_size=64):
+    def encode(self, texts, *, batch_size=64, on_batch=None):
         if self.fail_after is not None and self.calls >= self.fail_after:
             raise KeyboardInterrupt("killed")
         self.calls += 1
         self.seen.extend(texts)
+        for start in range(0, len(texts), batch_size):  # as TextEncoder: per batch
+            if on_batch is not None:
+                on_batch(len(texts[start: start + batch_size]))
         return np.stack([self.vector(t) for t in texts]) if texts else \
             np.zeros((0, self.hidden_size), np.float32)
 
@@ -168,3 +171,26 @@ def test_cli_with_a_real_encoder(tmp_path, capsys):
     np.testing.assert_allclose(F.load_features(data, "test"), want, atol=1e-6)
     with pytest.raises(SystemExit):
         F.main(["--dataset", str(tmp_path / "missing")])
+
+
+def test_progress_moves_per_batch_not_per_shard(tmp_path, monkeypatch):
+    """The bar advances as each encoder batch comes back, from the first one (a shard of
+    4,096 texts at ~17 texts/s would otherwise sit at 0% for minutes)."""
+    import tqdm
+
+    updates = []
+
+    class Bar:
+        def __init__(self, total, **kw):
+            self.total = total
+
+        def update(self, k):
+            updates.append(k)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    cache = F.FeatureCache(tmp_path / "c", FakeEncoder(), shard_size=10, batch_size=4)
+    cache.get_many([f"text {i}" for i in range(13)], progress=True)
+    assert updates == [4, 4, 2, 3]  # shard 1: batches 4 4 2; shard 2: 3

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import __version__
+from cotdrive_jax import __version__, cli_logging
 from cotdrive_jax.data import store
 from cotdrive_jax.data.splits import DEFAULT_FRACTIONS
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task
@@ -210,7 +210,7 @@ def main(argv=None) -> None:
                         "check_units=False (repeatable)")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    cli_logging.setup(fmt="%(levelname)s %(message)s")
     overrides = {k: v for k, v in (("max_neighbours", args.max_neighbours),
                                    ("stride", args.stride)) if v is not None}
     reader_options = {"dt": args.dt} if args.dt is not None else {}

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.export import torch_ensemble as te
 from cotdrive_jax.export import torch_layers as tl
 from cotdrive_jax.export import torch_model as tm
@@ -155,9 +156,10 @@ def flatten_params(params: Any) -> dict[str, np.ndarray]:
 
 def model_config_of(config):
     """The model ConfigDict of a full training config (config.model) or the model config."""
-    if "model" in config and "hidden" not in config:
-        return config["model"]
-    return config
+    cfg = config["model"] if "model" in config and "hidden" not in config else config
+    if cfg.get("dtype") == "auto":  # a config built in Python, not a workdir's (resolved)
+        cfg = {**tm.plain_config(cfg), "dtype": resolve_dtype("auto", what="export", backend="cpu")}
+    return cfg
 
 
 def torch_state_dict(params: Any, model_cfg) -> dict[str, torch.Tensor]:

@@ -19,6 +19,8 @@ Numerics that must equal the JAX model (cotdrive_jax/model/layers.py):
 
 from __future__ import annotations
 
+import functools
+import logging
 import math
 
 import torch
@@ -33,9 +35,41 @@ def elu(x: torch.Tensor) -> torch.Tensor:
     return F.elu(x)
 
 
+@functools.cache
+def cpu_has_bf16_lstm() -> bool:
+    """Does oneDNN run nn.LSTM under a bf16 CPU autocast here? (No on CPUs without native
+    bf16, e.g. AVX2-only or AVX-512 without BF16, or under ONEDNN_MAX_CPU_ISA=AVX2: it has
+    no bf16 LSTM primitive there and raises.) Probed once per process on a tiny LSTM."""
+    probe = nn.LSTM(2, 2, batch_first=True)
+    try:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            probe(torch.zeros(1, 1, 2))
+    except RuntimeError as e:
+        logging.getLogger(__name__).info(
+            "this CPU's oneDNN has no bf16 LSTM (%s): under bf16 autocast the LSTMs run in "
+            "float32, every other matmul in bf16", str(e).split(".")[0])
+        return False
+    return True
+
+
+class LSTM(nn.LSTM):
+    """nn.LSTM that keeps working under a bf16 CPU autocast where oneDNN has no bf16 LSTM:
+    there it runs in float32 (autocast off for this call) and returns float32, which the
+    bf16 ops after it take as usual. Elsewhere it is nn.LSTM unchanged."""
+
+    def forward(self, x, hx=None):
+        if (x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+                and torch.get_autocast_dtype("cpu") == torch.bfloat16
+                and not cpu_has_bf16_lstm()):
+            with torch.autocast("cpu", enabled=False):
+                hx = None if hx is None else tuple(h.float() for h in hx)
+                return super().forward(x.float(), hx)
+        return super().forward(x, hx)
+
+
 def make_lstm(n_in: int, n_hidden: int) -> nn.LSTM:
     """One-layer batch-first nn.LSTM with a single (input-side) bias, as the JAX LSTM."""
-    lstm = nn.LSTM(n_in, n_hidden, batch_first=True)
+    lstm = LSTM(n_in, n_hidden, batch_first=True)
     with torch.no_grad():
         lstm.bias_hh_l0.zero_()
     lstm.bias_hh_l0.requires_grad_(False)

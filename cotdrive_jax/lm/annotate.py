@@ -2,7 +2,7 @@
 
     python -m cotdrive_jax.lm.annotate --student STUDENT --windows DIR --out DIR \
         [--split test] [--limit N] [--batch-size 16] [--max-new-tokens 320] \
-        [--dtype bfloat16] [--drop-unparsed] [--features] [--encoder FOLDER] [--force]
+        [--dtype auto] [--drop-unparsed] [--features] [--encoder FOLDER] [--force]
 
 STUDENT is an HF folder, a finetune workdir (its `student/` folder), a .gguf file, or
 `shipped` (the base SmolLM2, not fine-tuned: a baseline). For every window of the chosen
@@ -48,8 +48,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax import cli_logging
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
+from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, write_json
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.agreement import spread_indices
@@ -98,20 +101,22 @@ def model_id(folder: Path) -> str:
 class StudentAnnotator:
     """Greedy annotations of scene facts by a student LM (batched, KV-cached)."""
 
-    def __init__(self, folder: str | Path, *, dtype: str = "bfloat16", batch_size: int = 16,
-                 max_new_tokens: int = 320):
+    def __init__(self, folder: str | Path, *, dtype: str = "auto", batch_size: int = 16,
+                 max_new_tokens: int = 320, progress: bool = False):
         from cotdrive_jax.lm.generate import Generator
         from cotdrive_jax.lm.load import load_hf
         from cotdrive_jax.lm.tokenizer import eos_ids, load_tokenizer
 
         self.folder = Path(folder)
         self.model_id = model_id(self.folder)
+        dtype = resolve_dtype(dtype, what="student LM")
         model, cfg = load_hf(self.folder, dtype=dtype)
         self.tokenizer = load_tokenizer(self.folder)
         self.generator = Generator(model, pad_id=self.tokenizer.pad_token_id,
                                    eos_ids=eos_ids(self.tokenizer, cfg), dtype=dtype,
                                    batch_size=batch_size)
         self.max_new_tokens = int(max_new_tokens)
+        self.progress = progress  # a decode-step bar per batch (a batch takes minutes)
         self.settings = {"dtype": dtype, "max_new_tokens": self.max_new_tokens,
                          "decoding": "greedy"}
         self.version = (f"student:{self.model_id}+{dialogue.prompts().version}"
@@ -122,7 +127,8 @@ class StudentAnnotator:
         from cotdrive_jax.lm.tokenizer import prompt_ids
 
         ids = [prompt_ids(self.tokenizer, p) for p in prompts]
-        out = self.generator.generate(ids, max_new_tokens=self.max_new_tokens)
+        out = self.generator.generate(ids, max_new_tokens=self.max_new_tokens,
+                                      progress=self.progress)
         texts = [self.tokenizer.decode(o, skip_special_tokens=True).strip() for o in out]
         return texts, [len(o) for o in out]
 
@@ -190,7 +196,7 @@ def _annotate_split(*, windows: Path, out: Path, split: str, task, annotator, li
 def annotate_windows(*, student: str | Path | None, windows: str | Path, out: str | Path,
                      splits: Sequence[str] = ("test",), limit: int | None = None,
                      batch_size: int = 16, max_new_tokens: int = 320,
-                     dtype: str = "bfloat16", chunk: int = 64, drop_unparsed: bool = False,
+                     dtype: str = "auto", chunk: int = 64, drop_unparsed: bool = False,
                      force: bool = False, progress: bool = True, annotator=None,
                      among: dict[str, Sequence[int]] | None = None) -> dict:
     """Annotate the windows' splits with the student; returns meta.json.
@@ -205,7 +211,8 @@ def annotate_windows(*, student: str | Path | None, windows: str | Path, out: st
     t_load = time.perf_counter()
     if annotator is None:
         annotator = StudentAnnotator(student_folder(student), dtype=dtype,
-                                     batch_size=batch_size, max_new_tokens=max_new_tokens)
+                                     batch_size=batch_size, max_new_tokens=max_new_tokens,
+                                     progress=progress)
     load_s = time.perf_counter() - t_load
     request = {"windows": str(windows.resolve()), "windows_fingerprint":
                windows_fingerprint(windows), "teacher": f"student:{annotator.model_id}",
@@ -248,7 +255,8 @@ def main(argv=None) -> None:
     p.add_argument("--limit", type=int, default=None, help="windows per split (spread evenly)")
     p.add_argument("--batch-size", type=int, default=16, help="rows per generate batch")
     p.add_argument("--max-new-tokens", type=int, default=320)
-    p.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
+    p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="student compute dtype (auto: bf16 where the machine has native bf16)")
     p.add_argument("--chunk", type=int, default=64, help="windows per durable append")
     p.add_argument("--drop-unparsed", action="store_true",
                    help="leave answers the parser rejects out of the JSONL")
@@ -259,7 +267,7 @@ def main(argv=None) -> None:
     p.add_argument("--force", action="store_true", help="start over if OUT differs")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     try:
         meta = annotate_windows(
             student=args.student, windows=args.windows, out=args.out,

@@ -57,7 +57,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from cotdrive_jax import cli_logging
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import atomic_dir, write_json
 from cotdrive_jax.lm import sft_data
 from cotdrive_jax.text.jsonl import JsonlAppender, repair_tail, write_jsonl
@@ -445,6 +448,8 @@ def train(config, workdir: str | os.PathLike) -> dict:
         raise ValueError("config.data.dataset is empty: pass --config.data.dataset=TEXT_DIR "
                          "(a Highway-Text / Urban-Text folder of build_dataset)")
     _check_config(config)
+    # "auto" decided once here, before the fingerprint: a resumed run keeps its dtype.
+    t.dtype = resolve_dtype(t.dtype, what="student SFT")
     folder = _model_folder(config.model)
     tok = load_tokenizer(folder)
     pad_id = int(tok.pad_token_id)
@@ -500,6 +505,9 @@ def train(config, workdir: str | os.PathLike) -> dict:
                  v["loss"], v["tokens"])
 
     t_start, steps_run, tokens_run = time.perf_counter(), 0, 0
+    # One tick per step (a step is seconds to minutes on a CPU): rate and ETA from the first.
+    bar = tqdm(total=budget, initial=step, unit="step", desc="SFT", smoothing=0.3,
+               disable=not t.get("progress", True))
     try:
         with JsonlAppender(metrics_path) as sink:
             if step == 0 and t.eval_at_start and not any(r["kind"] == "val" for r in metrics):
@@ -530,6 +538,8 @@ def train(config, workdir: str | os.PathLike) -> dict:
                 tokens_run += int(batch["attention_mask"].sum())
                 sink.write([rec])
                 metrics.append(rec)
+                bar.update(1)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", refresh=False)
                 if step % max(1, t.log_every) == 0 or step == budget:
                     rate = steps_run / (time.perf_counter() - t_start)
                     log.info("step %d/%d (epoch %.2f): loss %.4f, %.3f steps/s, %.0f "
@@ -544,6 +554,7 @@ def train(config, workdir: str | os.PathLike) -> dict:
                     # For the resume test: die as a kill -9 would (the save may be in flight).
                     os.kill(os.getpid(), signal.SIGKILL)
     finally:  # an error stops the run, but a checkpoint save in flight still completes
+        bar.close()
         ckpts.wait()
         ckpts.close()
     elapsed = time.perf_counter() - t_start
@@ -603,8 +614,7 @@ def main(argv=None) -> None:
     flags.mark_flags_as_required(["config", "workdir"])
 
     def run(_):
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s",
-                            force=True)
+        cli_logging.setup(force=True)
         for name in ("absl", "orbax", "jax"):
             logging.getLogger(name).setLevel(logging.WARNING)
         try:

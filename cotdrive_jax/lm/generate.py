@@ -28,13 +28,14 @@ stay float32.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from tqdm import tqdm
 
 from cotdrive_jax.lm.cache import (
     CacheOverflowError,
@@ -105,6 +106,7 @@ class Generator:
         self._state = state if compute == jnp.float32 else cast_matrices(state, compute)
         self.traces: dict[tuple, int] = {}
         self.stats: dict[str, float] = {}
+        self._on_step: Callable[[int], object] | None = None  # set by generate(progress=)
         self._prefill = jax.jit(self._prefill_fn)
         self._decode = jax.jit(self._decode_fn, static_argnames=("cap", "sample", "use_top_p"))
 
@@ -122,6 +124,7 @@ class Generator:
         group = micro_batch(rows, length, self.tokens_per_step)
 
         def run(batch):
+            jax.debug.callback(self._tick, 0)  # a micro-batch starts (progress, if shown)
             cache = init_cache(self.config, group, length, self.dtype)
             h, cache = model.hidden_states(batch[0], attention_mask=batch[1], cache=cache,
                                            dtype=self.dtype)
@@ -159,6 +162,9 @@ class Generator:
 
         def body(carry):
             i, tok, cache, out, done = carry
+            # Host tick per decode step (a no-op unless a progress bar listens): microseconds
+            # against a step of tens of milliseconds.
+            jax.debug.callback(self._tick, i)
             logits, cache = model(tok[:, None], cache=cache, dtype=self.dtype)
             tok, out, done = emit(i, logits[:, -1], out, done)
             return i + 1, tok, cache, out, done
@@ -168,6 +174,10 @@ class Generator:
         return out, steps
 
     # ------------------------------------------------------------------ host side
+    def _tick(self, i) -> None:
+        if self._on_step is not None:
+            self._on_step(int(i))
+
     def bucket(self, n: int) -> int:
         for b in self.buckets:
             if b >= n:
@@ -211,9 +221,11 @@ class Generator:
                                  f"{max_new_tokens} exceed max_cache={self.max_cache}")
 
     def generate(self, prompt_ids: Sequence[Sequence[int]], *, max_new_tokens: int,
-                 temperature: float = 0.0, top_p: float = 1.0, seed: int = 0
-                 ) -> list[list[int]]:
-        """New tokens of each prompt (in input order), up to and including an EOS."""
+                 temperature: float = 0.0, top_p: float = 1.0, seed: int = 0,
+                 progress: bool = False) -> list[list[int]]:
+        """New tokens of each prompt (in input order), up to and including an EOS.
+
+        `progress`: a tqdm bar per batch that moves with every decode step."""
         self._check(prompt_ids, max_new_tokens)
         if not 0.0 < top_p <= 1.0:  # also rejects NaN
             raise ValueError(f"top_p={top_p!r}: must be in (0, 1]")
@@ -240,10 +252,22 @@ class Generator:
                 mask[r, length - len(p):] = True
             mask[n:, -1] = True  # filler rows: one valid token, so no row is all padding
             done = np.arange(rows) >= n
+            name = f"batch {start // self.batch_size + 1}/{-(-len(order) // self.batch_size)}"
+            bar = None
+            if progress:  # prefill: a tick per micro-batch of ~tokens_per_step tokens
+                bar = tqdm(total=rows // micro_batch(rows, length, self.tokens_per_step),
+                           unit="part", mininterval=1.0,
+                           desc=f"prefill {name} ({n} x {length} tokens)")
+                self._on_step = lambda _, bar=bar: bar.update(1)
             t0 = time.perf_counter()
             logits, cache = self._prefill(self._state, ids, mask)
             jax.block_until_ready(logits)
             t1 = time.perf_counter()
+            if bar is not None:  # decode: a tick per step
+                bar.close()
+                bar = tqdm(total=max_new_tokens, unit="tok", mininterval=1.0,
+                           desc=f"decode {name} ({n} rows)")
+                self._on_step = lambda i, bar=bar: bar.update(i - bar.n)
             out, steps = self._decode(
                 self._state, cache, logits, done, np.asarray(self.eos_ids or (-1,), np.int32),
                 jnp.int32(max_new_tokens),
@@ -251,6 +275,9 @@ class Generator:
                 cap=cap, sample=sample, use_top_p=use_top_p)
             out = np.asarray(out)
             t2 = time.perf_counter()
+            if bar is not None:
+                self._on_step = None
+                bar.close()
             eos = set(self.eos_ids)
             for r, i in enumerate(pos):
                 row = out[r, :max_new_tokens].tolist()

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax import cli_logging
 from cotdrive_jax.io_utils import atomic_dir, write_json
 
 log = logging.getLogger(__name__)
@@ -377,7 +378,7 @@ def main(argv=None) -> None:
                    help="GGUF file (default: the shipped SmolLM2-135M-Instruct)")
     p.add_argument("--out", type=Path, default=None, help="folder (default: the cache)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     t0 = time.perf_counter()
     folder = convert_gguf(args.gguf or shipped_smollm2_gguf(), args.out)
     print(f"{folder} ({time.perf_counter() - t0:.1f} s)")

@@ -53,7 +53,10 @@ def model_config() -> ml_collections.ConfigDict:
     c.use_interaction = True
     c.cross = "attention"  # "attention" | "mlp"
     c.decoder = "ensemble"  # "ensemble" | "mlp"
-    c.dtype = "float32"  # "float32" | "bfloat16" (bf16 matmuls, f32 params and outputs)
+    # "auto" | "float32" | "bfloat16" (bf16 matmuls, f32 params and outputs). "auto": bf16
+    # where the machine has native bf16, float32 elsewhere (cotdrive_jax.dtypes); train.py
+    # writes the resolved choice into the workdir's config.json.
+    c.dtype = "auto"
     # Trajectory parameterisation (see decoder.py).
     c.anchor = "cv"  # "cv": means are residuals on a constant-velocity rollout; "zero"
     c.anchor_steps = 2  # CV velocity = mean displacement over the last anchor_steps steps
@@ -94,8 +97,8 @@ def validate(cfg) -> None:
         raise ValueError(f"cross {cfg.cross!r}: 'attention' or 'mlp'")
     if cfg.decoder not in ("ensemble", "mlp"):
         raise ValueError(f"decoder {cfg.decoder!r}: 'ensemble' or 'mlp'")
-    if cfg.dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"dtype {cfg.dtype!r}: 'float32' or 'bfloat16'")
+    if cfg.dtype not in ("auto", "float32", "bfloat16"):
+        raise ValueError(f"dtype {cfg.dtype!r}: 'auto', 'float32' or 'bfloat16'")
     if cfg.anchor not in ("cv", "zero"):
         raise ValueError(f"anchor {cfg.anchor!r}: 'cv' or 'zero'")
     parse_ensemble(cfg.ensemble)

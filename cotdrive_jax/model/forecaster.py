@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import ml_collections
 from flax import nnx
 
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.model import config as config_lib
 from cotdrive_jax.model.crossmodal import CrossModal
 from cotdrive_jax.model.decoder import TrajectoryDecoder
@@ -34,7 +35,7 @@ class Forecaster(nnx.Module):
     def __init__(self, cfg, *, rngs: nnx.Rngs):
         config_lib.validate(cfg)
         self.cfg = ml_collections.FrozenConfigDict(cfg)  # static, hashable
-        dtype = DTYPES[cfg.dtype]
+        dtype = DTYPES[resolve_dtype(cfg.dtype, what="forecaster")]
         self.num_members = config_lib.num_members(cfg)
         self.num_modes = config_lib.num_modes(cfg)
         self.language = LanguageEncoder(cfg, dtype=dtype, rngs=rngs)

@@ -41,8 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax import cli_logging
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
+from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
 from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, mark_output, write_json
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.agreement import spread_indices
@@ -108,7 +110,8 @@ def _annotate_chunk(teacher, facts: list, *, cot: bool) -> tuple[dict, dict]:
 
 
 def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bool,
-                 limit: int | None, batch: int, progress: bool) -> int:
+                 limit: int | None, batch: int, progress: bool,
+                 among: Sequence[int] | None = None) -> int:
     writer = SplitWriter(out, split)
     if (finished := writer.finished()) is not None:
         return finished.records
@@ -122,7 +125,12 @@ def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bo
                 [{"id": window_id(arrays, int(chunk[k])), "index": int(chunk[k]),
                   "split": split, "error": errors[k]} for k in sorted(errors)])
 
-    return writer.write(spread_indices(len(arrays["lat"]), limit), annotate, chunk=batch,
+    n = len(arrays["lat"])
+    pool = np.arange(n) if among is None else np.asarray(among, np.int64)
+    if len(pool) and (pool.min() < 0 or pool.max() >= n):
+        raise ValueError(f"{windows}: {split} has {n} windows; `among` names window "
+                         f"{int(pool.max() if pool.max() >= n else pool.min())}")
+    return writer.write(pool[spread_indices(len(pool), limit)], annotate, chunk=batch,
                         desc=f"{dataset_name(task.name)} {split}", progress=progress,
                         all_failed_is_error=True).records
 
@@ -130,8 +138,13 @@ def _build_split(*, windows: Path, out: Path, split: str, task, teacher, cot: bo
 def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: str = "analytic",
                        teacher_options: dict | None = None, cot: bool = True,
                        limit: int | None = None, splits: Sequence[str] = SPLITS,
-                       batch: int = 256, force: bool = False, progress: bool = True) -> dict:
-    """Annotate every (or `limit` per split) window of `windows`; returns meta.json."""
+                       batch: int = 256, force: bool = False, progress: bool = True,
+                       among: dict[str, Sequence[int]] | None = None) -> dict:
+    """Annotate every (or `limit` per split) window of `windows`; returns meta.json.
+
+    `limit` windows are spread evenly over the split, or over `among[split]` (window
+    indices, e.g. those another dataset annotated, so that the two can be paired)."""
+    among = {k: sorted(int(i) for i in v) for k, v in (among or {}).items()}
     windows, out = Path(windows), Path(out)
     wmeta = store.load_meta(windows)
     task = store.task_from_meta(wmeta)
@@ -148,14 +161,17 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
     request = {"windows": str(windows.resolve()), "windows_fingerprint":
                windows_fingerprint(windows), "teacher": teacher.name,
                "teacher_version": teacher.version, "teacher_options": _recorded(options),
-               "cot": cot, "limit": limit, "splits": list(splits)}
+               "cot": cot, "limit": limit, "splits": list(splits),
+               **({"among": hashlib.sha256(json.dumps(among, sort_keys=True).encode())
+                   .hexdigest()[:16]} if among else {})}
     meta_path = out / "meta.json"
     if meta_path.exists() and json.loads(meta_path.read_text()).get("request") == request:
         return json.loads(meta_path.read_text())
     prepare_out(out, request, force, keep)
     t0 = time.perf_counter()
     counts = {s: _build_split(windows=windows, out=out, split=s, task=task, teacher=teacher,
-                              cot=cot, limit=limit, batch=batch, progress=progress)
+                              cot=cot, limit=limit, batch=batch, progress=progress,
+                              among=among.get(s))
               for s in splits}
     failed = {s: len(read_jsonl(out / f"{s}.failed.jsonl")) for s in splits
               if (out / f"{s}.failed.jsonl").exists()}
@@ -201,12 +217,13 @@ def main(argv=None) -> None:
                    help="also cache text-encoder features of the annotations")
     p.add_argument("--encoder", default=None, help="HF folder (default: shipped MiniLM)")
     p.add_argument("--pool", default="max", choices=("max", "mean"))
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
-                   help="encoder compute dtype (bf16: ~2.5x faster here, cosine 0.99998)")
+    p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="encoder compute dtype (auto: bf16 where the machine has native bf16, "
+                        "~2.5x faster there, cosine 0.99998; float32 elsewhere)")
     p.add_argument("--force", action="store_true", help="start over if OUT differs")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     try:
         meta = build_text_dataset(
             windows=args.windows, out=args.out, teacher_name=args.teacher,

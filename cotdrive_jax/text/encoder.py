@@ -17,9 +17,12 @@ compilations per shape. Inside one jitted call the batch runs as micro-batches o
 <= `tokens_per_step` tokens (lax.map), which keeps the working set in cache. Texts longer
 than the model maximum are truncated (counted in `truncated`, warned once per call).
 
-dtype "float32" (default) matches transformers' fp32 BertModel to ~6e-6 max abs on MiniLM.
-"bfloat16" casts the matmul kernels once and runs matmuls in bf16 with f32 accumulation
-(embeddings, norms, softmax and the residual stream stay f32): ~2.5x faster here, with
+dtype "auto" (default of load_text_encoder) is bfloat16 where the machine has native bf16,
+float32 elsewhere (cotdrive_jax.dtypes). "float32" matches transformers' fp32 BertModel to
+~6e-6 max abs on MiniLM. "bfloat16" casts the matmul kernels once and runs matmuls in bf16
+with f32 accumulation (embeddings, norms, softmax and the residual stream stay f32): ~2.5x
+faster on a CPU with native bf16, slower than float32 on one without (bench/text_encoder.py),
+with
 features at cosine >= 0.99998 to fp32 on analytic-teacher annotations (bench/text_encoder.py).
 
 The tokenizer is the folder's own `tokenizer.json` (or `vocab.txt` + `tokenizer_config.
@@ -30,11 +33,12 @@ core stays torch-free. Tests check the ids against AutoTokenizer's.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import importlib.util
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -43,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.text.hf_weights import EncoderConfig, load_params, read_config
 
 log = logging.getLogger(__name__)
@@ -57,6 +62,8 @@ DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 DEFAULT_BUCKETS = tuple(range(16, 257, 16)) + tuple(range(288, 513, 32))
 # Tokens per micro-batch inside one jitted call (see TextEncoder._micro_batched).
 TOKENS_PER_STEP = 2048
+# Batches dispatched ahead of the one being read back (host padding overlaps XLA).
+IN_FLIGHT = 2
 MASK_BIAS = -1e9  # additive attention bias of padding keys: exp() underflows to exactly 0
 
 
@@ -283,6 +290,7 @@ class TextEncoder:
                  pool: str = "max", dtype: str = "float32", max_length: int | None = None,
                  buckets: Sequence[int] = DEFAULT_BUCKETS,
                  tokens_per_step: int = TOKENS_PER_STEP):
+        dtype = resolve_dtype(dtype, what="text encoder")
         if pool not in POOLS:
             raise ValueError(f"pool={pool!r}: choose one of {POOLS}")
         if dtype not in DTYPES:
@@ -377,18 +385,31 @@ class TextEncoder:
             length = self.bucket(max(len(ids[i]) for i in pos))
             yield (pos, *self.pad([ids[i] for i in pos], rows=rows, length=length))
 
-    def encode(self, texts: Sequence[str], *, batch_size: int = 64) -> np.ndarray:
-        """Pooled features, float32 (len(texts), hidden), in the order of `texts`."""
+    def encode(self, texts: Sequence[str], *, batch_size: int = 64,
+               on_batch: Callable[[int], object] | None = None) -> np.ndarray:
+        """Pooled features, float32 (len(texts), hidden), in the order of `texts`.
+
+        `on_batch(n)` is called as each batch's n features are read back (a progress bar
+        moves from the first batch, not at the end of the call)."""
         if batch_size < 1:
             raise ValueError(f"batch_size={batch_size}: must be >= 1")
         ids = self.tokenize(texts)
         out = np.empty((len(ids), self.hidden_size), np.float32)
-        pending = []  # dispatch every batch before reading any back: host and XLA overlap
+        pending = collections.deque()
         for pos, tok, mask in self._batches(ids, batch_size):
+            # A few batches in flight: the host pads the next while XLA runs this one.
             pending.append((pos, self._pooled(self._state, tok, mask)))
-        for pos, feats in pending:
-            out[pos] = np.asarray(feats)[: len(pos)]
+            if len(pending) > IN_FLIGHT:
+                self._read_back(out, *pending.popleft(), on_batch)
+        while pending:
+            self._read_back(out, *pending.popleft(), on_batch)
         return out
+
+    @staticmethod
+    def _read_back(out, pos, feats, on_batch) -> None:
+        out[pos] = np.asarray(feats)[: len(pos)]
+        if on_batch is not None:
+            on_batch(len(pos))
 
     def hidden_states(self, texts: Sequence[str], *, batch_size: int = 64) -> list[np.ndarray]:
         """Last hidden state of each text's valid tokens, float32 (n_tokens, hidden)."""
@@ -407,10 +428,12 @@ class TextEncoder:
 
 
 def load_text_encoder(path: str | Path | None = None, *, pool: str = "max",
-                      dtype: str = "float32", max_length: int | None = None,
+                      dtype: str = "auto", max_length: int | None = None,
                       buckets: Sequence[int] = DEFAULT_BUCKETS) -> TextEncoder:
     """A TextEncoder from a local HF folder (BERT/MiniLM or DistilBERT), default the shipped
-    MiniLM-L6. `max_length` caps tokens (default: the model's and tokenizer's maximum)."""
+    MiniLM-L6. `max_length` caps tokens (default: the model's and tokenizer's maximum);
+    dtype "auto" is bf16 only where it is native (cotdrive_jax.dtypes)."""
+    dtype = resolve_dtype(dtype, what="text encoder")
     folder = shipped_model_dir() if path is None else Path(path)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: encoder folder not found")

@@ -22,6 +22,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import write_json
 from cotdrive_jax.text.jsonl import read_jsonl
 
@@ -51,8 +53,13 @@ def default_num_layers(model_dir: Path) -> int:
 
 def bertscore(*, candidates: Sequence[str], references: Sequence[str],
               model_dir: str | os.PathLike | None = None, num_layers: int | None = None,
-              batch_size: int = 64, idf: bool = False) -> dict:
-    """Mean and per-pair BERTScore (precision, recall, F1; unrescaled, in [-1, 1])."""
+              batch_size: int = 64, idf: bool = False, dtype: str = "auto",
+              progress: bool = False) -> dict:
+    """Mean and per-pair BERTScore (precision, recall, F1; unrescaled, in [-1, 1]).
+
+    The model runs in PyTorch on the CPU; dtype "auto" runs its matmuls in bf16 (CPU
+    autocast) only where the CPU has native bf16 (cotdrive_jax.dtypes), else float32.
+    `progress`: bert-score's own tqdm bars (embedding, then matching), per batch."""
     if len(candidates) != len(references):
         raise ValueError(f"{len(candidates)} candidates but {len(references)} references")
     if not candidates:
@@ -62,12 +69,18 @@ def bertscore(*, candidates: Sequence[str], references: Sequence[str],
         raise FileNotFoundError(f"{model_dir}: not a model folder (no config.json)")
     num_layers = num_layers or default_num_layers(model_dir)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # a local folder; never ask a hub
-    from bert_score import score  # imports torch: only here, never at package import
+    dtype = resolve_dtype(dtype, what="BERTScore model", backend="cpu")
+    import torch  # bert-score's own dependency: only here, never at package import
+    from bert_score import score
 
-    p, r, f = score(list(candidates), list(references), model_type=str(model_dir),
-                    num_layers=num_layers, batch_size=batch_size, idf=idf, device="cpu")
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+        p, r, f = score(list(candidates), list(references), model_type=str(model_dir),
+                        num_layers=num_layers, batch_size=batch_size, idf=idf, device="cpu",
+                        verbose=progress)
+    p, r, f = (x.float() for x in (p, r, f))
     return {
         "model": str(model_dir), "num_layers": num_layers, "idf": idf, "rescaled": False,
+        "dtype": dtype,
         "pairs": len(candidates),
         "precision": float(p.mean()), "recall": float(r.mean()), "f1": float(f.mean()),
         "per_pair": {"precision": p.tolist(), "recall": r.tolist(), "f1": f.tolist()},
@@ -124,6 +137,9 @@ def main(argv=None) -> None:
     p.add_argument("--idf", action="store_true", help="idf weighting from the references")
     p.add_argument("--limit", type=int, default=None, help="score the first N pairs")
     p.add_argument("--out", type=Path, default=None, help="write the scores as JSON")
+    p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="model dtype (auto: bf16 where the CPU has native bf16)")
+    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
         ids, cands, refs, unmatched = paired_texts(pred=args.pred, ref=args.ref,
@@ -131,7 +147,8 @@ def main(argv=None) -> None:
         if args.limit:
             ids, cands, refs = ids[:args.limit], cands[:args.limit], refs[:args.limit]
         result = bertscore(candidates=cands, references=refs, model_dir=args.model,
-                           num_layers=args.num_layers, idf=args.idf)
+                           num_layers=args.num_layers, idf=args.idf, dtype=args.dtype,
+                           progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e

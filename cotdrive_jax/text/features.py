@@ -25,12 +25,14 @@ import logging
 import re
 import sys
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from cotdrive_jax import cli_logging
+from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
 from cotdrive_jax.io_utils import atomic_path, write_json
 
 log = logging.getLogger(__name__)
@@ -48,7 +50,8 @@ class Encoder(Protocol):
     pool: str
     hidden_size: int
 
-    def encode(self, texts: Sequence[str], *, batch_size: int = 64) -> np.ndarray: ...
+    def encode(self, texts: Sequence[str], *, batch_size: int = 64,
+               on_batch: Callable[[int], object] | None = None) -> np.ndarray: ...
 
 
 def feature_slug(model_id: str, pool: str) -> str:
@@ -176,18 +179,19 @@ class FeatureCache:
             if progress:
                 from tqdm import tqdm
 
-                bar = tqdm(total=len(todo), unit="text", desc=f"encoding ({self.pool})")
+                # Per batch (encode's on_batch), with rate and ETA from the first one.
+                bar = tqdm(total=len(todo), unit="text", desc=f"encoding ({self.pool})",
+                           mininterval=1.0, smoothing=0.1)
             for start in range(0, len(todo), self.shard_size):
                 chunk = todo[start: start + self.shard_size]
-                vectors = self.encoder.encode([text_of[k] for k in chunk],
-                                              batch_size=self.batch_size)
+                vectors = self.encoder.encode(
+                    [text_of[k] for k in chunk], batch_size=self.batch_size,
+                    **({"on_batch": bar.update} if bar is not None else {}))
                 if vectors.shape != (len(chunk), self.hidden):
                     raise ValueError(f"encoder {self.model_id} returned {vectors.shape} for "
                                      f"{len(chunk)} texts; expected hidden {self.hidden}")
                 self.encoded += len(chunk)
                 self._commit(chunk, np.asarray(vectors, np.float32))
-                if bar is not None:
-                    bar.update(len(chunk))
             if bar is not None:
                 bar.close()
         out = np.empty((len(keys), self.hidden), np.float32)
@@ -292,12 +296,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--dataset", type=Path, required=True, help="folder with {split}.jsonl")
     p.add_argument("--encoder", default=None, help="HF folder (default: shipped MiniLM)")
     p.add_argument("--pool", default="max", choices=("max", "mean"))
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
+                   help="encoder compute dtype (auto: bf16 where the machine has native bf16)")
     p.add_argument("--field", default="annotation", help="record field to encode")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cli_logging.setup()
     from cotdrive_jax.text.encoder import load_text_encoder
 
     try:
