@@ -4,8 +4,8 @@
     python -m cotdrive_jax.train --config configs/sumo_highway.py --workdir runs/sumo_highway/train
     python -m cotdrive_jax.train --config configs/sumo_highway.py:paper --workdir ...  # full size
 
-The default is sized for the main job on a 2-core CPU (training + evaluation within about
-12 minutes; see SIZE below); `:paper` is the paper's setting (hidden 64, 3 interaction
+The default is sized for the main job on a 2-core CPU without native bf16 (training +
+evaluation in about 4 minutes in float32; see SIZE below); `:paper` is the paper's setting (hidden 64, 3 interaction
 layers, ensemble 3x2, 16 epochs of every training window).
 """
 
