@@ -5,8 +5,8 @@
     python -m cotdrive_jax.train --config configs/sumo_highway.py:paper --workdir ...  # full size
 
 The default is sized for the main job on a 2-core CPU without native bf16 (training +
-evaluation in about 4 minutes in float32; see SIZE below); `:paper` is the paper's setting (hidden 64, 3 interaction
-layers, ensemble 3x2, 16 epochs of every training window).
+evaluation in about 4 minutes in float32; see SIZE below); `:paper` is the paper's setting
+(hidden 64, 3 interaction layers, ensemble 3x2, 16 epochs of every training window).
 """
 
 from cotdrive_jax import config_common as common
