@@ -122,7 +122,7 @@ def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
     c.train.steps_per_epoch = 0  # 0: one pass over the training windows
     c.train.lr = 1e-3  # SGDR peak (Adam)
     c.train.lr_min = 1e-5  # SGDR floor
-    c.train.restart_epochs = 4  # cosine cycle length; warm restart after each
+    c.train.restart_epochs = 4.0  # cosine cycle length in epochs (a fraction is fine)
     c.train.b1 = 0.9
     c.train.b2 = 0.999
     c.train.clip_norm = 10.0  # global gradient-norm clip (CS-LSTM clips at 10)

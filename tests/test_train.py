@@ -165,11 +165,12 @@ def test_tiny_overfits_a_handful_of_windows(tmp_path, compile_cache):
     from cotdrive_jax.train import train_and_evaluate
 
     data = make_data(tmp_path / "d", {"train": 8, "val": 8, "test": 8}, missing_text=0)
-    # 4 steps per "epoch" over the same 8 windows: the very program the other tests
-    # compile (the learning-rate cycle is 4 steps there too), found in the cache.
-    c = tiny_config(data, **{"train.epochs": 40, "train.steps_per_epoch": 4,
-                             "train.log_every": 4, "train.ckpt_every": 10_000,
-                             "eval.val_every": 0})
+    # 160 steps over the same 8 windows with a 4-step learning-rate cycle: the very
+    # program the other tests compile (their cycle is 4 steps too), found in the cache.
+    # Four "epochs" of 40 steps, not forty of 4: an epoch end writes a checkpoint.
+    c = tiny_config(data, **{"train.epochs": 4, "train.steps_per_epoch": 40,
+                             "train.restart_epochs": 0.1, "train.log_every": 4,
+                             "train.ckpt_every": 10_000, "eval.val_every": 0})
     summary = train_and_evaluate(c, tmp_path / "w")
     assert summary["steps"] == 160 and summary["samples_per_s"] > 0
     loss = [r["loss"] for r in rows(tmp_path / "w", "train")]
