@@ -225,7 +225,8 @@ class Generator:
                  progress: bool = False) -> list[list[int]]:
         """New tokens of each prompt (in input order), up to and including an EOS.
 
-        `progress`: a tqdm bar per batch that moves with every decode step."""
+        `progress`: per batch, a tqdm bar that moves with every prefill micro-batch, then
+        one that moves with every decode step."""
         self._check(prompt_ids, max_new_tokens)
         if not 0.0 < top_p <= 1.0:  # also rejects NaN
             raise ValueError(f"top_p={top_p!r}: must be in (0, 1]")

@@ -186,7 +186,7 @@ class FeatureCache:
                 chunk = todo[start: start + self.shard_size]
                 vectors = self.encoder.encode(
                     [text_of[k] for k in chunk], batch_size=self.batch_size,
-                    **({"on_batch": bar.update} if bar is not None else {}))
+                    on_batch=bar.update if bar is not None else None)
                 if vectors.shape != (len(chunk), self.hidden):
                     raise ValueError(f"encoder {self.model_id} returned {vectors.shape} for "
                                      f"{len(chunk)} texts; expected hidden {self.hidden}")
