@@ -431,8 +431,9 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
                     # bikes in the val split, the plain ADE (FDE) decides.
                     value = val_result.get(best_metric[2:])
                 if value is None:
-                    raise KeyError(f"eval.best_metric={best_metric!r} not in the validation "
-                                   f"metrics {sorted(val_result)}")
+                    raise KeyError(f"eval.best_metric={best_metric!r} has no value among the "
+                                   f"validation metrics {sorted(val_result)} (the val split "
+                                   f"has {len(val_arrays['text_valid'])} windows)")
                 improved = meta["best"] is None or value < meta["best"]
                 if improved:
                     meta["best"], meta["best_step"] = float(value), step

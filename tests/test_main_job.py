@@ -152,7 +152,8 @@ def test_student_stages(workdir):
                                                                              "student"))
     assert teacher["num_windows"] == student["num_windows"] == 3
     assert rows["constant velocity"]["num_windows"] == 3
-    assert teacher["rmse_5s"] != student["rmse_5s"]  # the language input differs
+    # The language input differs (ADE: these 3 windows need not reach 5 s of future).
+    assert teacher["ade"] != student["ade"]
     assert "student annotations" in report["table"]
 
 

@@ -115,9 +115,10 @@ def _two_recordings(tmp_path):
 
 def test_chunks_and_shards_hold_the_same_windows(tmp_path):
     src = _two_recordings(tmp_path)
+    # By agent: both recordings have train windows, so the train split spans chunks.
     whole = prepare_mod.prepare(source="ngsim", path=src, task="highway",
-                                out=tmp_path / "whole")
-    small = prepare_mod.prepare(source="ngsim", path=src, task="highway",
+                                out=tmp_path / "whole", split_by="agent")
+    small = prepare_mod.prepare(source="ngsim", path=src, task="highway", split_by="agent",
                                 out=tmp_path / "small", chunk_rows=50, shard_windows=40)
     assert small["shards"]["train"] > 1 and whole["shards"]["train"] == 1
     assert small["counts"] == whole["counts"] and small["labels"] == whole["labels"]

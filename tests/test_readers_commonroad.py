@@ -27,7 +27,7 @@ def test_commonroad_io_reads_the_2020a_fixture(tmp_path):
 @pytest.mark.parametrize("writer", [F.write_commonroad_2020a, F.write_commonroad_2018b])
 @pytest.mark.parametrize("engine", ["commonroad-io", "xml"])
 def test_reads_both_versions_with_both_engines(tmp_path, writer, engine):
-    t = read_commonroad(writer(tmp_path / "s.xml"), engine=engine)
+    t = read_commonroad(writer(tmp_path / "s.xml"), engine=engine, frame="map")
     assert t.meta["commonroad_engine"] == engine
     assert t.frame_rate == pytest.approx(10.0)
     car, truck = _agent(t, 101), _agent(t, 102)
@@ -38,7 +38,13 @@ def test_reads_both_versions_with_both_engines(tmp_path, writer, engine):
     np.testing.assert_allclose(truck["y"], 5.25)
     assert car["agent_type"][0] == AgentType.CAR and truck["agent_type"][0] == AgentType.TRUCK
     assert truck["length"][0] == pytest.approx(10.0) and truck["width"][0] == pytest.approx(2.5)
-    assert np.all(t["lane"] == -1)
+    assert np.all(t["lane"] == 1) and np.all(t["lane_sign"] == 1)  # the one lanelet
+    assert t.meta["frame"] == {1: "map"}
+    road = read_commonroad(tmp_path / "s.xml", engine=engine)  # frame="auto": a road
+    assert road.meta["frame"] == {1: "road"}
+    # x along the lanelet's centre line from its start, y to its left (centre y = 3.5).
+    np.testing.assert_allclose(_agent(road, 102)["y"], 5.25 - 3.5, atol=1e-9)
+    np.testing.assert_allclose(_agent(road, 101)["x"], car["x"], atol=1e-9)
 
 
 def test_engines_agree(tmp_path):

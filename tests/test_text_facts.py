@@ -10,7 +10,9 @@ import pytest
 
 from cotdrive_jax.data.tasks import get_task
 from cotdrive_jax.data.tracks import AgentType
+from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.facts import SceneFacts, describe, facts_from_split, scene_facts
+from cotdrive_jax.text.teachers import get_teacher
 from tests import text_scenes as ts
 from tests.window_fixtures import make_windows, small_task
 
@@ -160,3 +162,107 @@ def test_facts_from_split_on_random_windows(name):
         assert f.agent_id == int(arrays["agent_id"][i])
         assert all(n.distance >= 0 and n.gap >= 0 for n in f.neighbours)
         json.dumps(f.to_dict())
+
+
+# --- missing values: said in the text, never formatted as numbers (issue 14 item 5) -----
+
+
+def _all_prompt_text(f: SceneFacts) -> str:
+    """Every text a teacher backend is sent for these facts (analytic, openai and local
+    all build their user turns with dialogue.step_message) and the student's prompt."""
+    steps = (*dialogue.STEPS, dialogue.DIRECT)
+    return "\n".join([dialogue.student_prompt(f)]
+                     + [dialogue.step_message(s, f)["content"] for s in steps])
+
+
+def _lane_change_without_lane_ids(task=HIGHWAY):
+    """A CommonRoad-like highway window: no lane ids, the target 2.4 m right of where it
+    was 3 s ago (more than half a lane: a lane change, at a time nobody knows)."""
+    return ts.window(task, ts.Agent(speed=26.0, vx=0.8),
+                     [ts.Agent(x=3.5, y=30.0, speed=25.0), ts.Agent(x=0.0, y=-25.0)],
+                     lane_known=False)
+
+
+def test_lane_change_without_lane_ids_has_no_time_and_the_text_says_so():
+    # Regression: describe() (and the analytic teacher's answers) formatted
+    # lane_change_ago_s, None for a change inferred from geometry, as a number:
+    # TypeError: unsupported format string passed to NoneType.__format__.
+    w = _lane_change_without_lane_ids()
+    assert not w["lane_known"] and not w["lane_valid"].any()
+    f = scene_facts(w, HIGHWAY)
+    assert not f.lane_known
+    assert (f.target.lane_change, f.target.lane_change_ago_s) == ("right", None)
+    text = describe(f)
+    assert text["history"].startswith("- lane change inferred: to the right (moved more than "
+                                      "half a 3.5 m lane; lane ids unknown, so its time is "
+                                      "unknown)")
+    assert "lane ids unknown" in text["road"]
+    prompts = _all_prompt_text(f)
+    assert "None" not in prompts and "nan" not in prompts.lower()
+    result = get_teacher("analytic").annotate(f)
+    assert dialogue.annotation_maneuver(result.annotation)[0] == "right"
+    assert "lane ids unknown" in result.answers["interaction"]
+    assert "a change to the right lane (lane ids unknown), within the 4 s window" in \
+        result.answers["prediction"]
+    assert "None" not in "\n".join(result.answers.values())
+    direct = get_teacher("analytic").annotate(f, cot=False)
+    assert dialogue.annotation_maneuver(direct.annotation)[0] == "right"
+
+
+def test_lane_ids_flagged_known_but_the_target_lane_missing_count_as_unknown():
+    # Offsets count lanes from the target's lane at t0: without it, none means anything.
+    w = _lane_change_without_lane_ids()
+    flagged = dict(w, lane_known=np.asarray(True))
+    assert scene_facts(flagged, HIGHWAY) == scene_facts(w, HIGHWAY)
+    partly = dict(flagged, lane_valid=flagged["hist_valid"].copy())
+    partly["lane_valid"][0, -1] = False  # the target's own lane unknown at t0
+    f = scene_facts(partly, HIGHWAY)
+    assert not f.lane_known and f.target.lane_change_ago_s is None
+    assert "lane ids unknown" in describe(f)["road"]
+
+
+def test_unknown_type_and_size_are_said_not_passed_off_as_known():
+    unknown = int(AgentType.UNKNOWN)
+    w = ts.window(HIGHWAY, ts.Agent(speed=25.0, type=unknown, size=(0.0, 0.0)),
+                  [ts.Agent(y=30.0, speed=24.0, type=unknown, size=(0.0, 0.0)),
+                   ts.Agent(x=3.5, y=-20.0, speed=26.0, size=(4.2, 0.0))])
+    f = scene_facts(w, HIGHWAY)
+    t, (a, b) = f.target, f.neighbours
+    assert (t.type, t.size_known, t.length, t.width) == ("unknown", False, 4.5, 1.8)
+    assert (a.type, a.size_known) == ("unknown", False)
+    assert (b.size_known, b.length, b.width) == (False, 4.2, 1.8)  # the known half is kept
+    text = describe(f)
+    assert text["target"].startswith("Target: road user of unknown type (size unknown, "
+                                     "taken as 4.5 x 1.8 m), speed 25.00 m/s")
+    assert text["agents"].splitlines()[0].startswith(
+        "- unknown #1 (type unknown; size unknown, taken as 4.5 x 1.8 m): same lane")
+    assert text["agents"].splitlines()[1].startswith("- car #2 (size unknown, taken as 4.2 x "
+                                                     "1.8 m)")
+    assert "(1 of unknown type, 1 car)" in text["statistics"]
+    result = get_teacher("analytic").annotate(f)
+    assert "target road user of unknown type at 25.0 m/s" in result.annotation
+    assert "1 of unknown type" in result.answers["background"]
+    assert SceneFacts.from_dict(json.loads(json.dumps(f.to_dict()))) == f
+    # Known sizes keep their text (and a facts dict without the flag still loads).
+    g = scene_facts(ts.cut_in(HIGHWAY), HIGHWAY)
+    assert g.target.size_known and "Target: car (4.5 x 1.8 m)" in describe(g)["target"]
+    d = g.to_dict()
+    for agent in (d["target"], *d["neighbours"]):
+        del agent["size_known"]
+    assert SceneFacts.from_dict(d) == g
+
+
+def test_short_history_names_the_span_it_has():
+    f = scene_facts(ts.window(URBAN, ts.Agent(speed=6.0, steps=2)), URBAN)  # 2 points
+    assert f.target.history_s == 0.5
+    text = describe(f)
+    assert "over its whole 0.5 s history" in text["history"]
+    assert "(mean +0.00 over its whole 0.5 s history)" in text["target"]
+    assert "last 1 s" not in text["history"] + text["target"]
+    full = describe(scene_facts(ts.window(URBAN, ts.Agent(speed=6.0)), URBAN))
+    assert "over the last 1 s" in full["history"] and "(last 1 s mean" in full["target"]
+    # A target seen at t0 only (no window of the readers has one; facts still cope).
+    g = scene_facts(ts.window(HIGHWAY, ts.Agent(speed=20.0, steps=1)), HIGHWAY)
+    assert g.target.history_s == 0.0
+    assert "lateral speed +0.00 m/s at t0, no earlier history" in describe(g)["history"]
+    dialogue.parse_annotation(get_teacher("analytic").annotate(g).annotation)

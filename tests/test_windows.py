@@ -7,9 +7,9 @@ import pytest
 
 from cotdrive_jax.data import labels
 from cotdrive_jax.data.resample import resample
-from cotdrive_jax.data.splits import assign_splits
+from cotdrive_jax.data.splits import assign_splits, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, get_task, window_schema
-from cotdrive_jax.data.windows import make_windows, split_rule, split_windows
+from cotdrive_jax.data.windows import make_windows, split_windows
 from tests.track_builders import random_highway, straight_track, table_of
 
 HIGHWAY = get_task("highway")
@@ -175,7 +175,9 @@ def test_lateral_without_lanes_uses_displacement():
     n = 300
     tr = straight_track(1, n=n, lane=-1, lane_sign=0)
     tr["y"] = np.where(np.arange(n) < 150, 0.0, 3.5)  # jump one lane to the left
-    w = make_windows(table_of([tr]), HIGHWAY, seed=0)
+    with pytest.raises(ValueError, match="no lane ids .*lanes_required=False"):
+        make_windows(table_of([tr]), HIGHWAY, seed=0)
+    w = make_windows(table_of([tr]), HIGHWAY.replace(lanes_required=False), seed=0)
     lat = np.array(LATERAL)[w["lat"]]
     assert (lat[np.abs(w["t0"] - 15.0) < 3.9] == "left").all()
     assert (lat[np.abs(w["t0"] - 15.0) > 4.1] == "keep").all()
@@ -258,16 +260,16 @@ def test_stride_and_min_future():
 
 def test_splits_disjoint_by_vehicle_and_seeded():
     table = random_highway(seed=5, n_agents=60, recordings=2)
-    w = make_windows(table, HIGHWAY, seed=7)
+    w = make_windows(table, HIGHWAY, seed=7, split_by="agent")
     parts = split_windows(w)
     ids = {name: set(zip(p["recording"], p["agent_id"], strict=True))
            for name, p in parts.items()}
     assert not ids["train"] & ids["val"]
     assert not ids["train"] & ids["test"]
     assert not ids["val"] & ids["test"]
-    again = make_windows(table, HIGHWAY, seed=7)
+    again = make_windows(table, HIGHWAY, seed=7, split_by="agent")
     np.testing.assert_array_equal(w["split"], again["split"])
-    other = make_windows(table, HIGHWAY, seed=8)
+    other = make_windows(table, HIGHWAY, seed=8, split_by="agent")
     assert not np.array_equal(w["split"], other["split"])
 
 
@@ -328,7 +330,7 @@ def test_lane_change_span_counts_time_not_rows_across_gaps():
     keep = np.ones(400, bool)
     keep[200:260] = False
     tr = {k: v[keep] for k, v in tr.items()}
-    w = make_windows(table_of([tr]), HIGHWAY, seed=0)
+    w = make_windows(table_of([tr]), HIGHWAY, seed=0, split_by="agent")  # keeps them all
     lat = np.array(LATERAL)[w["lat"]]
     before = w["t0"] < 20.0
     # 20 rows after t0 = 19 s lie past the hole (29 s, after the change), but 4 s after
@@ -344,11 +346,11 @@ def test_published_split_is_kept():
         tr["split"] = np.full(len(tr["x"]), a % 3)
     w = make_windows(table_of(tracks), HIGHWAY, seed=0)
     np.testing.assert_array_equal(w["split"], (w["agent_id"] - 1) % 3)
-    assert split_rule(table_of(tracks)) == "published"
+    assert plan_splits(table_of(tracks), seed=0, span_s=8.0).rule == "published"
     del tracks[0]["split"]
     for tr in tracks[1:]:
         del tr["split"]
-    assert split_rule(table_of(tracks)) == "by agent id"
+    assert plan_splits(table_of(tracks), seed=0, span_s=8.0).rule == "time"
 
 
 def test_upsampling_is_refused_unless_asked():

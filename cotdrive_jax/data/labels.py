@@ -13,7 +13,23 @@ Where a highway source has no lanes, the lateral displacement over the same span
 half a lane (1.75 m) stands in for a lane change.
 
 Lateral, urban: the heading change from t0 to the last valid future step beyond
-`turn_deg` (30 deg): counter-clockwise is a left turn.
+`turn_deg` (30 deg): counter-clockwise is a left turn. Headings follow the path, and a
+standing agent keeps its last moving heading (tracks.py, "Headings").
+
+Lateral, standing targets (both rules): a target that stays within `min_path_m` (1 m)
+of its t0 position over every valid point of the window's history and future
+(`path_extent`) is "keep" (`keep_if_standing`), whatever its lanes or headings say. An
+agent that does not move makes no maneuver, and its headings (a file's column, or a
+held one) and lateral offsets carry only noise: on real ApolloScape files 48 % of such
+targets were labelled left or right, 42 % of all turn labels. Why the extent, not the
+summed path length: position jitter adds up along a path (3 cm of jitter sums to ~2 m
+over the 41 points of a highway window) but not in the farthest point. Why history and
+future, not the future alone: the highway rule looks 4 s back as well (a lane change
+just made is "left"/"right" though the future is straight), so only a target that
+stands over the whole window is surely without a maneuver; for the urban rule a target
+moving in its history only ends at its last moving heading, which the heading change
+from t0 measures (near zero for a straight stop) anyway. 1 m: a walking pedestrian
+covers it within a second, 3 cm of jitter reaches it never.
 
 Longitudinal (STDAN thresholds): ratio of the mean speed over the valid future steps to
 the mean speed over the valid history steps (floored at `min_speed_mps` so a standing
@@ -51,6 +67,18 @@ def lateral_from_heading(*, heading_change_rad, turn_deg: float) -> np.ndarray:
     limit = np.deg2rad(turn_deg)
     return np.where(heading_change_rad > limit, LEFT,
                     np.where(heading_change_rad < -limit, RIGHT, KEEP)).astype(np.int8)
+
+
+def path_extent(dx, dy, valid) -> np.ndarray:
+    """Farthest valid point from t0 (metres): dx, dy (windows, steps) offsets from the
+    target's t0 position over its history and future, valid (windows, steps) bool."""
+    d = np.hypot(np.asarray(dx, np.float64), np.asarray(dy, np.float64))
+    return np.where(valid, d, 0.0).max(-1, initial=0.0)
+
+
+def keep_if_standing(lat, *, path_m, min_path_m: float) -> np.ndarray:
+    """Lateral labels `lat`, "keep" where the target's `path_extent` is below min_path_m."""
+    return np.where(np.asarray(path_m) < min_path_m, KEEP, lat).astype(np.int8)
 
 
 def longitudinal(*, hist_speed, hist_valid, fut_speed, fut_valid, decel_ratio: float,

@@ -22,11 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from cotdrive_jax import __version__, cli_logging
-from cotdrive_jax.data import store
-from cotdrive_jax.data.splits import DEFAULT_FRACTIONS
+from cotdrive_jax.data import duplicates, store
+from cotdrive_jax.data.audit import LeakageCheck
+from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task
 from cotdrive_jax.data.tracks import TrackError, TrackTable
-from cotdrive_jax.data.windows import label_counts, make_windows, split_rule, split_windows
+from cotdrive_jax.data.windows import label_counts, make_windows, split_windows, window_span_s
 from cotdrive_jax.io_utils import atomic_dir
 
 log = logging.getLogger(__name__)
@@ -36,12 +37,17 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             skip_bad_tracks: bool = False, build_tfds: bool = True,
             fractions=DEFAULT_FRACTIONS, reader_options: dict | None = None,
             task_overrides: dict | None = None, force: bool = False,
+            split_by: str = "auto", keep_duplicates: bool = False,
             chunk_rows: int = 250_000, shard_windows: int = 250_000) -> dict:
     """Run the whole preparation; returns the meta dict written to DIR/meta.json.
 
-    Windows are cut a group of recordings at a time (about `chunk_rows` rows at the task
-    rate per group) and written in shards of about `shard_windows` windows, so memory
-    stays bounded (a window is ~4 KB: full highD is tens of GB of windows).
+    Recordings that repeat another's trajectories are dropped (duplicates.py) unless
+    `keep_duplicates`; the split rule is planned over the whole dataset (splits.py,
+    `split_by`), and the leakage check (the share of val/test future points that are
+    train inputs, audit.py) is recorded in meta.json. Windows are cut a group of
+    recordings at a time (about `chunk_rows` rows at the task rate per group) and
+    written in shards of about `shard_windows` windows, so memory stays bounded (a
+    window is ~4 KB: full highD is tens of GB of windows).
     """
     from cotdrive_jax.data.readers import read_source
 
@@ -61,6 +67,8 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
         "skip_bad_tracks": skip_bad_tracks,
         "reader_options": reader_options or {},
         "tfds": build_tfds,
+        "split_by": split_by,
+        "keep_duplicates": keep_duplicates,
     }
     if not force and (out / "meta.json").exists():
         old = store.load_meta(out)
@@ -73,10 +81,30 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
     table = read_source(source, path, skip_bad_tracks=skip_bad_tracks,
                         **(reader_options or {}))
     t_read = time.perf_counter() - t0
+    found = [] if keep_duplicates else duplicates.find_duplicates(table)
+    dropped = duplicates.describe(table, found)
+    if found:
+        table = duplicates.drop_recordings(table, [d["dropped"] for d in found])
+        log.warning("dropped %d recordings that repeat another's trajectories (%d rows; "
+                    "--keep-duplicates keeps them): %s", len(found),
+                    sum(d["rows"] for d in dropped),
+                    ", ".join(f"{d['dropped']} = {d['copy_of']}" for d in dropped[:5])
+                    + (", ..." if len(dropped) > 5 else ""))
+    frames = table.meta.get("frame") or {}
+    if not spec.highway and "road" in frames.values():
+        log.warning("%s: the tracks are in a road frame (a highway lanelet network); the "
+                    "%s task's lateral labels are turns (heading change > %g deg) and do "
+                    "not see lane changes: the highway task labels those", path, task,
+                    spec.turn_deg)
+    plan = plan_splits(table, seed=seed, fractions=fractions, split_by=split_by,
+                       span_s=window_span_s(spec))
     with atomic_dir(out) as tmp:
         writer = _ShardWriter(tmp, shard_windows)
+        leakage = LeakageCheck(spec)
         for part in _recording_groups(table, spec, chunk_rows):
-            writer.add(make_windows(part, spec, seed=seed, fractions=fractions))
+            windows = make_windows(part, spec, seed=seed, fractions=fractions, plan=plan)
+            leakage.add(windows)
+            writer.add(windows)
         writer.close()
         t_windows = time.perf_counter() - t0 - t_read
         if writer.total == 0:
@@ -89,7 +117,10 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             "source": source,
             "seed": seed,
             "fractions": list(fractions),
-            "split_rule": split_rule(table),
+            "split_rule": plan.rule,
+            "split_plan": plan.describe(),
+            "leakage": leakage.result(),
+            "duplicates": dropped,
             "frame_rate": table.frame_rate,
             "num_rows": len(table),
             "num_tracks": table.num_tracks(),
@@ -208,6 +239,12 @@ def main(argv=None) -> None:
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a reader option, e.g. frame_rate=2.5, sort_rows=True, "
                         "check_units=False (repeatable)")
+    p.add_argument("--split-by", default="auto", choices=RULES,
+                   help="auto (default): the source's own split, else whole recording "
+                        "groups (10 or more), else time blocks within each recording; "
+                        "agent: CS-LSTM's split by vehicle id, which leaks futures")
+    p.add_argument("--keep-duplicates", action="store_true",
+                   help="keep recordings whose trajectories repeat another's")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     args = p.parse_args(argv)
     cli_logging.setup(fmt="%(levelname)s %(message)s")
@@ -223,7 +260,8 @@ def main(argv=None) -> None:
         meta = prepare(source=args.source, path=args.path, task=args.task, out=args.out,
                        seed=args.seed, skip_bad_tracks=args.skip_bad_tracks,
                        build_tfds=not args.no_tfds, reader_options=reader_options,
-                       task_overrides=overrides, force=args.force)
+                       task_overrides=overrides, force=args.force,
+                       split_by=args.split_by, keep_duplicates=args.keep_duplicates)
     except (TrackError, FileNotFoundError, ValueError) as e:
         # Bad input is the user's to fix: the message names file, row and column.
         p.exit(2, f"prepare: error: {e}\n")
@@ -239,14 +277,26 @@ def _literal(text: str):
 
 
 def summary(meta: dict, out) -> None:
+    """The counts, the split rule, the leakage check and the label balance per split."""
     c = meta["counts"]
     total = sum(c.values())
     print(f"{out}: {total} windows (train {c['train']}, val {c['val']}, test {c['test']}) "
           f"from {meta['num_tracks']} tracks, {meta['skipped_tracks']} skipped")
-    for kind, names in (("lat", LATERAL), ("lon", LONGITUDINAL)):
-        counts = np.array([[meta["labels"][s][kind][n] for n in names] for s in SPLITS]).sum(0)
-        print(f"  {kind}: " + ", ".join(f"{n} {int(v)}" for n, v in zip(names, counts,
-                                                                       strict=True)))
+    dup = meta.get("duplicates") or []
+    if dup:
+        print(f"  duplicates: {len(dup)} recordings dropped as copies of others "
+              f"({sum(d['rows'] for d in dup)} rows)")
+    leak = meta.get("leakage") or {}
+    print(f"  split: {meta.get('split_rule')}; leakage (val/test future points among "
+          f"train inputs): " + ", ".join(f"{k} {v:.2%}" for k, v in leak.items()))
+    print(f"  {'':6}{'lat keep/left/right':>24}{'lon keep/decel/accel':>24}")
+    for s in SPLITS:
+        cells = []
+        for kind, names in (("lat", LATERAL), ("lon", LONGITUDINAL)):
+            v = [meta["labels"][s][kind][n] for n in names]
+            share = "/".join(f"{x / max(sum(v), 1):.0%}" for x in v)
+            cells.append(f"{share:>24}")
+        print(f"  {s:<6}" + "".join(cells))
 
 
 if __name__ == "__main__":

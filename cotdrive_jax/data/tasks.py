@@ -43,6 +43,12 @@ class TaskSpec:
     min_hist_steps: int = 0  # windows need this many contiguous history points; 0 = all
     min_fut_steps: int = 1  # windows need at least this many contiguous future points
     stride: int = 1  # a window at every `stride`-th task step of each track
+    # Highway: a carriageway without lane ids is refused (its lateral labels would be
+    # guesses); False labels it by lateral displacement beyond half a lane instead.
+    lanes_required: bool = True
+    # Lateral "keep" for a target within this of its t0 position over the window's whole
+    # valid history and future (labels.keep_if_standing; urban and highway alike).
+    min_path_m: float = 1.0
 
     @property
     def required_hist(self) -> int:

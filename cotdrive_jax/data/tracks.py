@@ -13,6 +13,25 @@ the ids count for that row: +1 when a larger id is further to the driver's right
 CS-LSTM, highD lower carriageway), -1 when a larger id is further left (highD upper
 carriageway, SUMO lane index), 0 where lanes are unknown. Labels use
 `(lane_later - lane_now) * lane_sign > 0` for "moved right".
+
+Headings (`motion_heading`, through `derive_kinematics(..., heading=column)`; every
+reader goes through it, with the source's own heading column where it has one: highD's
+velocity direction, CommonRoad's orientation, ApolloScape's heading, none for NGSIM and
+CS-LSTM .mat): a heading follows the path. An agent moves at a row where its
+displacement over a 1 s window centred on the row (`MOVE_BASELINE_S`, at least one row
+either side) is at least 0.5 m (`MIN_MOVE_M`), so a standing agent whose positions
+jitter by a few centimetres does not (3 cm of jitter at 10 Hz gives central-difference
+speeds of ~0.3 m/s, but ~4 cm of displacement over 1 s); there the heading is the
+direction of that displacement, or the source's column where it agrees with it within
+15 deg (`HEADING_AGREE_DEG`). Why not 30 deg: a column right only some of the time, as
+ApolloScape's, still agrees by chance within 30 deg in 1/6 of its wrong rows, and those
+errors of up to 30 deg flipped ~1 % of the moving targets' urban labels in a test
+scene (~0.1 % at 15 deg), while a 1 s path of 0.5 m or more is itself good to a few
+degrees (tests/heading_fixtures.py, 5 simulated minutes of the SUMO crossing). A
+standing agent keeps its last moving heading (its first moving heading before it has
+moved), so the frame of a window centred on it has its history behind it. The column
+alone heads an agent that never moves (0 without one); a track that never moves 0.5 m
+within 1 s but 0.5 m over its whole span (a crawler) heads along that displacement.
 """
 
 from __future__ import annotations
@@ -225,30 +244,105 @@ def track_bounds(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts[track_of_row], ends[track_of_row]
 
 
-def derive_kinematics(recording, agent, t, x, y, *, min_speed: float = 0.2) -> dict:
+# The heading rule (module docstring, "Headings"); readers pass their heading column.
+MOVE_BASELINE_S = 1.0  # "moving": displacement over at least this span of time ...
+MIN_MOVE_M = 0.5  # ... of at least this many metres (0.5 m/s on average)
+HEADING_AGREE_DEG = 15.0  # a source's heading counts where within this of the path's
+
+
+def motion_heading(keys, t, x, y, *, column=None, baseline_s: float = MOVE_BASELINE_S,
+                   min_move_m: float = MIN_MOVE_M,
+                   agree_deg: float = HEADING_AGREE_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """(heading float32 rad, moving bool) per row by the heading rule (module docstring).
+
+    Rows sorted by track key (`track_key`), then time. `column`: the source's own
+    heading per row (rad, NaN where it has none), or None.
+
+    1. Path heading: the direction of the displacement between the rows at the ends of
+       a `baseline_s` window centred on the row (shifted to stay inside the track at its
+       ends, at least one row either side, across gaps too). The row is moving where
+       that displacement is at least `min_move_m`. A track with no moving row whose
+       first-to-last displacement is at least `min_move_m` (a crawler) is moving
+       throughout, along that displacement.
+    2. Moving rows: the column where it is within `agree_deg` of the path heading, else
+       the path heading.
+    3. Standing rows hold the heading of the track's last moving row (of its first
+       moving row before it has moved). A track that never moves keeps its column (0
+       where it has none).
+    """
+    keys = np.asarray(keys)
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, np.float32), np.zeros(0, bool)
+    t = np.asarray(t, np.float64)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    first, last = track_bounds(keys)
+    idx = np.arange(n)
+    # Window [lo_t, hi_t] of baseline_s around each row, kept inside its track.
+    t_first, t_last = t[first], t[last]
+    lo_t = np.clip(t - 0.5 * baseline_s, t_first, np.maximum(t_first, t_last - baseline_s))
+    hi_t = np.minimum(lo_t + baseline_s, t_last)
+    # Rows at the window ends: one search over (track, time - track start), a composite
+    # float key whose tracks lie apart by more than any track's span.
+    tid = np.cumsum(np.r_[True, keys[1:] != keys[:-1]]) - 1
+    rel = t - t_first
+    scale = float(rel.max()) + 2.0 * baseline_s + 10.0
+    comp = tid * scale + rel
+    tol = 1e-6 + 4.0 * float(np.spacing(np.abs(comp).max()))
+    p = np.searchsorted(comp, tid * scale + (lo_t - t_first) - tol, "left")
+    q = np.searchsorted(comp, tid * scale + (hi_t - t_first) + tol, "right") - 1
+    p = np.clip(np.minimum(p, np.maximum(idx - 1, first)), first, idx)
+    q = np.clip(np.maximum(q, np.minimum(idx + 1, last)), idx, last)
+    dx, dy = x[q] - x[p], y[q] - y[p]
+    moving = (q > p) & (np.hypot(dx, dy) >= min_move_m)
+    path = np.arctan2(dy, dx)
+    # Crawlers: no moving row, but the whole track moved.
+    cx, cy = x[last] - x[first], y[last] - y[first]
+    never = np.bincount(tid, moving, minlength=tid[-1] + 1)[tid] == 0
+    crawl = never & (np.hypot(cx, cy) >= min_move_m)
+    path = np.where(crawl, np.arctan2(cy, cx), path)
+    moving = moving | crawl
+    chosen = path
+    fallback = np.zeros(n)
+    if column is not None:
+        col = np.asarray(column, np.float64)
+        has = np.isfinite(col)
+        col0 = np.where(has, col, 0.0)
+        agrees = has & (np.abs(wrap_angle(col0 - path)) <= np.deg2rad(agree_deg))
+        chosen = np.where(agrees, col0, path)
+        fallback = col0
+    # Hold through stops: the last moving row's heading, else the first moving row's.
+    prev = np.maximum.accumulate(np.where(moving, idx, -1))
+    nxt = np.minimum.accumulate(np.where(moving, idx, n)[::-1])[::-1]
+    held = np.where(prev >= first, chosen[np.maximum(prev, 0)],
+                    np.where(nxt <= last, chosen[np.minimum(nxt, n - 1)], fallback))
+    heading = np.where(moving, chosen, held)
+    return wrap_angle(heading).astype(np.float32), moving
+
+
+def derive_kinematics(recording, agent, t, x, y, *, heading=None,
+                      baseline_s: float = MOVE_BASELINE_S, min_move_m: float = MIN_MOVE_M,
+                      agree_deg: float = HEADING_AGREE_DEG) -> dict:
     """Heading (rad), speed (m/s) and acceleration (m/s^2) from positions, per track.
 
-    Rows must be sorted by (recording, agent, time). Central differences inside a
-    track, one-sided at its ends; a single-row track gets zeros. Heading is held from
-    the last moving row where the agent moves slower than `min_speed` (a standing
-    agent has no direction of its own).
+    Rows must be sorted by (recording, agent, time). Speed and acceleration: central
+    differences inside a track, one-sided at its ends; a single-row track gets zeros.
+    Heading: the heading rule (`motion_heading`, module docstring) with the source's own
+    heading column `heading` (rad, NaN where missing) where given, so a reader that has
+    one passes it here: headings follow the path where the agent moves, the column only
+    where it agrees with the path or where the agent never moves, and a standing agent
+    keeps its last moving heading.
     """
     keys = track_key(recording, agent)
-    first, _ = track_bounds(keys)
-    idx = np.arange(len(keys))
     vx = central_difference(keys, t, x)
     vy = central_difference(keys, t, y)
     speed = np.hypot(vx, vy)
-    heading = np.arctan2(vy, vx)
-    # Carry the last moving heading forward through stops (vectorised forward fill).
-    moving = speed >= min_speed
-    last_moving = np.where(moving, idx, -1)
-    last_moving = np.maximum.accumulate(last_moving)
-    ok = (last_moving >= first)
-    heading = np.where(ok, heading[np.maximum(last_moving, 0)], heading)
+    hd, _ = motion_heading(keys, t, x, y, column=heading, baseline_s=baseline_s,
+                           min_move_m=min_move_m, agree_deg=agree_deg)
     accel = central_difference(keys, t, speed)
     return {
-        "heading": heading.astype(np.float32),
+        "heading": hd,
         "speed": speed.astype(np.float32),
         "accel": accel.astype(np.float32),
     }

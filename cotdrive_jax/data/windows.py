@@ -22,7 +22,7 @@ import numpy as np
 
 from cotdrive_jax.data import labels as labels_lib
 from cotdrive_jax.data.resample import Rows, resample
-from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, assign_splits
+from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, SplitPlan, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, TaskSpec, window_schema
 from cotdrive_jax.data.tracks import TrackTable, track_bounds, wrap_angle
 
@@ -31,13 +31,24 @@ _NEIGHBOUR_BUDGET = 1 << 22
 
 
 def make_windows(table: TrackTable, task: TaskSpec, *, seed: int,
-                 fractions=DEFAULT_FRACTIONS, chunk: int = 8192) -> dict[str, np.ndarray]:
+                 fractions=DEFAULT_FRACTIONS, split_by: str = "auto",
+                 plan: SplitPlan | None = None, chunk: int = 8192) -> dict[str, np.ndarray]:
+    """Windows of `table`; `plan` (from `splits.plan_splits` over the whole dataset, as
+    prepare makes it) or, without one, a plan of this table by `split_by`. Windows the
+    plan drops (a time-block split's gaps) are not returned."""
     rows = resample(table, task.rate_hz)
     if task.highway:
         check_travel_direction(rows)
+        check_lanes(rows, task)
+    if plan is None:
+        plan = plan_splits(table, seed=seed, fractions=fractions, split_by=split_by,
+                           span_s=window_span_s(task))
     index = _RowIndex(rows)
     centres = find_centres(rows, index, task)
-    split_of_row = row_splits(rows, seed=seed, fractions=fractions)
+    centre_split = plan.centre_splits(rows, centres, span_before_s=(task.hist_steps - 1)
+                                      * task.dt, span_after_s=task.fut_steps * task.dt)
+    keep = centre_split >= 0
+    centres, centre_split = centres[keep], centre_split[keep]
     packed = _pack(rows, index)
     blocks = _Blocks(packed, task.hist_steps, task.fut_steps)
     packed_has_nan = bool(np.isnan(packed[:, 5]).any())
@@ -45,9 +56,14 @@ def make_windows(table: TrackTable, task: TaskSpec, *, seed: int,
     out = {k: np.zeros((len(centres),) + shape, dtype) for k, (shape, dtype) in schema.items()}
     for s in range(0, len(centres), chunk):
         part = slice(s, s + chunk)
-        _windows_for(rows, packed, blocks, index, task, centres[part], split_of_row,
+        _windows_for(rows, packed, blocks, index, task, centres[part], centre_split[part],
                      {k: v[part] for k, v in out.items()}, packed_has_nan)
     return out
+
+
+def window_span_s(task: TaskSpec) -> float:
+    """Seconds from a window's first history point to its last future point."""
+    return (task.hist_steps - 1 + task.fut_steps) * task.dt
 
 
 def check_travel_direction(rows: Rows, *, min_speed: float = 2.0) -> None:
@@ -74,17 +90,28 @@ def check_travel_direction(rows: Rows, *, min_speed: float = 2.0) -> None:
             f"task, which rotates each window by its target's heading")
 
 
-def split_rule(table_or_rows) -> str:
-    """"published" where the source carries its own split for every row (CS-LSTM .mat
-    TrainSet/ValSet/TestSet), else "by agent id" (ours, seeded, splits.py)."""
-    split = table_or_rows["split"]
-    return "published" if len(split) and bool((split >= 0).all()) else "by agent id"
+def check_lanes(rows: Rows, task: TaskSpec) -> None:
+    """Highway lateral labels are lane changes: refuse a carriageway without lanes.
 
-
-def row_splits(rows: Rows, *, seed: int, fractions=DEFAULT_FRACTIONS) -> np.ndarray:
-    if split_rule(rows) == "published":
-        return rows["split"].astype(np.int8)
-    return assign_splits(rows["recording"], rows["agent"], seed=seed, fractions=fractions)
+    Where `task.lanes_required` is False, such tracks are labelled by their lateral
+    displacement instead (more than half a lane, 1.75 m, within +-4 s).
+    """
+    if not task.lanes_required or len(rows) == 0:
+        return
+    known = (rows["lane"] >= 0) & (rows["lane_sign"] != 0)
+    group = rows["recording"].astype(np.int64) * 256 + rows["direction"].astype(np.int64)
+    uniq, inv = np.unique(group, return_inverse=True)
+    without = np.bincount(inv, known) == 0
+    if without.any():
+        g = uniq[np.argmax(without)]
+        files = rows.meta.get("files") or {}
+        where = files.get(int(g // 256), files.get(str(g // 256))) if isinstance(
+            files, dict) else None
+        raise ValueError(
+            f"{where or rows.meta.get('source', 'tracks')}: recording {g // 256} has no lane "
+            f"ids (lane -1 on every row); the highway task's lateral labels are lane "
+            f"changes and need lanes (a CommonRoad file needs its lanelet network). Pass "
+            f"the task override lanes_required=False to label by lateral displacement")
 
 
 def _pack(rows: Rows, index: _RowIndex) -> np.ndarray:
@@ -265,7 +292,7 @@ def _neighbours(rows: Rows, index: _RowIndex, centres: np.ndarray,
 
 
 def _windows_for(rows: Rows, packed: np.ndarray, blocks: _Blocks, index: _RowIndex,
-                 task: TaskSpec, centres: np.ndarray, split_of_row: np.ndarray, out: dict,
+                 task: TaskSpec, centres: np.ndarray, centre_split: np.ndarray, out: dict,
                  packed_has_nan: bool) -> None:
     """Fill `out` (views of the result arrays for these centres) in place."""
     w = len(centres)
@@ -331,7 +358,7 @@ def _windows_for(rows: Rows, packed: np.ndarray, blocks: _Blocks, index: _RowInd
     out["origin"][:, 1] = rows["y"][centres]
     out["theta"][:] = theta
     out["neighbour_id"][:] = np.where(nb >= 0, rows["agent"][np.where(nb >= 0, nb, 0)], -1)
-    out["split"][:] = split_of_row[centres]
+    out["split"][:] = centre_split
 
 
 def _rotate_into_target_frame(xy: np.ndarray, theta: np.ndarray) -> None:
@@ -349,7 +376,25 @@ def _rotate_into_target_frame(xy: np.ndarray, theta: np.ndarray) -> None:
 
 def _lateral(rows: Rows, index: _RowIndex, task: TaskSpec, centres, lane_known, fut_heading,
              fut_valid, theta) -> np.ndarray:
-    """Lateral labels; fut_heading (W, F) world headings of the target's future."""
+    """Lateral labels; fut_heading (W, F) world headings of the target's future.
+
+    Urban: heading change; highway: lanes, or lateral offsets without lanes; either way
+    "keep" for a target that stays within `task.min_path_m` of its t0 position over the
+    window's valid history and future (labels.keep_if_standing).
+    """
+    # Farthest valid history / future point from t0, in world metres (float64 rows).
+    offsets = np.r_[np.arange(-(task.hist_steps - 1), 0), np.arange(1, task.fut_steps + 1)]
+    around, ok = index.offset_rows(centres, offsets)
+    path_m = labels_lib.path_extent(rows["x"][around] - rows["x"][centres, None],
+                                    rows["y"][around] - rows["y"][centres, None], ok)
+    lat = _lateral_by_rule(rows, index, task, centres, lane_known, fut_heading, fut_valid,
+                           theta)
+    return labels_lib.keep_if_standing(lat, path_m=path_m, min_path_m=task.min_path_m)
+
+
+def _lateral_by_rule(rows: Rows, index: _RowIndex, task: TaskSpec, centres, lane_known,
+                     fut_heading, fut_valid, theta) -> np.ndarray:
+    """The lateral rule of the task (labels.py), before the standing rule."""
     if not task.highway:
         last = np.where(fut_valid.any(-1), fut_valid.shape[1] - 1 -
                         np.argmax(fut_valid[:, ::-1], -1), 0)

@@ -16,6 +16,14 @@ entry is an error naming the field, feature, agent and step; an agent type code 
 tracks.AgentType is an error naming the code (AgentType.UNKNOWN is a type of its own,
 reasoned about as a vehicle of unknown kind).
 
+Missing values are facts too, and the text says so rather than printing a number: no lane
+ids (`lane_known` False, or the target's own lane unknown at t0) -> lanes inferred from
+LANE_WIDTH_M geometry and a lane change inferred from the lateral shift, with no time
+(`lane_change_ago_s` None); an unknown type -> "of unknown type"; an unknown size (0 in
+agent_size) -> DEFAULT_SIZE, flagged `size_known=False` ("size unknown, taken as ...");
+a target history shorter than VELOCITY_WINDOW_S -> rates over what there is, and the text
+names that span; no neighbours -> "none".
+
 `SceneFacts.to_dict()` / `SceneFacts.from_dict()` round-trip through JSON. Floats are
 rounded (2 decimals; 3 for accelerations and rates) so their text renders identically
 wherever they are computed.
@@ -68,10 +76,12 @@ class AgentFacts:
     heading_deg: float  # CCW from the target's forward
     vx: float  # m/s, velocity from the last ~1 s of positions (+ right)
     vy: float  # m/s (+ forward)
-    length: float
+    length: float  # m; DEFAULT_SIZE of its type where the source gives none
     width: float
     lane_delta: int | None  # lanes right of the target's lane (- left); None unknown
     history_s: float  # seconds of contiguous history up to t0
+    # False: length or width not given (0 in agent_size); the DEFAULT_SIZE is used.
+    size_known: bool = dataclasses.field(default=True, kw_only=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +94,8 @@ class TargetFacts(AgentFacts):
     yaw_rate_deg_s: float  # over the last ~1 s, CCW + (left)
     heading_change_deg: float  # over the contiguous history, CCW +
     lane_change: str | None  # "left"/"right": the lane id changed during the history
-    lane_change_ago_s: float | None  # seconds since that change
+    lane_change_ago_s: float | None  # seconds since that change; None: unknown (a change
+    #                                  inferred from the lateral shift, lane ids unknown)
     lane_cue: str | None  # "left"/"right": lateral speed beyond LANE_CUE_MPS
     turn_cue: str | None  # "left"/"right": yaw rate beyond TURN_CUE_DEG_S
 
@@ -113,7 +124,8 @@ class SceneFacts:
     history_s: float  # task history span (s), t0 included
     sensing_m: float  # neighbours farther than this at t0 are not in the window
     horizons_s: tuple[int, ...]  # whole seconds of the future the prediction covers
-    lane_known: bool  # lane ids given by the source (else inferred from geometry)
+    lane_known: bool  # lane ids given by the source and the target's lane known at t0
+    #                   (else lanes are inferred from geometry)
     lanes_left: int  # lanes seen to the target's left (from neighbours or its own history)
     lanes_right: int
     density: float
@@ -181,7 +193,9 @@ def scene_facts(window: Mapping[str, np.ndarray], task: TaskSpec) -> SceneFacts:
     av = np.asarray(window["agent_valid"], bool)
     types = np.asarray(window["agent_type"])
     sizes = np.asarray(window["agent_size"], np.float64)
-    lane_known = bool(window["lane_known"])
+    # Lane offsets count lanes from the target's lane at t0: without it (lane_valid False
+    # there) no offset means anything, whatever the source's flag says.
+    lane_known = bool(window["lane_known"]) and bool(lv[0, -1])
     highway = bool(task.highway)
     if not av[0]:
         raise ValueError("window field 'agent_valid': the target (agent 0) is not valid")
@@ -296,10 +310,12 @@ def _kinematics(h: np.ndarray, valid: np.ndarray, dt: float) -> dict[str, float]
             "start": start, "history_s": (last - start) * dt}
 
 
-def _size(type_name: str, size: np.ndarray) -> tuple[float, float]:
+def _size(type_name: str, size: np.ndarray) -> tuple[float, float, bool]:
+    """(length, width, known): the DEFAULT_SIZE of the type where the source gives none."""
     length, width = float(size[0]), float(size[1])
     dl, dw = DEFAULT_SIZE[type_name]
-    return (length if length > 0 else dl), (width if width > 0 else dw)
+    return (length if length > 0 else dl), (width if width > 0 else dw), bool(
+        length > 0 and width > 0)
 
 
 def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool,
@@ -307,7 +323,7 @@ def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool
     kin = _kinematics(h, valid, dt)
     last, start = len(valid) - 1, kin["start"]
     speeds = h[valid, _SPEED]
-    length, width = _size(type_name, size)
+    length, width, size_known = _size(type_name, size)
     lane_change, ago = None, None
     lanes = np.flatnonzero(lane_valid)
     if lane_known and len(lanes):
@@ -321,7 +337,8 @@ def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool
             ago = (last - lanes[i]) * dt
     shift = h[last, _X] - h[start, _X]
     if lane_change is None and highway and not lane_known and abs(shift) > LANE_WIDTH_M / 2:
-        lane_change = "right" if shift > 0 else "left"  # lanes unknown: half a lane moved
+        # Lanes unknown: more than half a lane moved is a change, at a time unknown.
+        lane_change = "right" if shift > 0 else "left"
     vx, yaw_deg = kin["vx"], math.degrees(kin["yaw"])
     lane_cue = None
     if highway and abs(vx) >= LANE_CUE_MPS:
@@ -333,7 +350,7 @@ def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool
         slot=0, type=type_name, x=0.0, y=0.0, speed=_r(h[last, _SPEED]),
         accel=_r(h[last, _ACC], 3), heading_deg=_r(math.degrees(h[last, _HEAD])),
         vx=_r(vx), vy=_r(kin["vy"]), length=_r(length), width=_r(width), lane_delta=0,
-        history_s=_r(kin["history_s"]), speed_mean=_r(speeds.mean()),
+        history_s=_r(kin["history_s"]), size_known=size_known, speed_mean=_r(speeds.mean()),
         speed_min=_r(speeds.min()), speed_max=_r(speeds.max()),
         accel_mean=_r(kin["acc_mean"], 3), lateral_shift=_r(shift),
         yaw_rate_deg_s=_r(yaw_deg, 3),
@@ -369,7 +386,7 @@ def _neighbour_facts(slot, h, valid, lane_valid, type_name, size, target: Target
     x, y = float(h[last, _X]), float(h[last, _Y])
     speed = float(h[last, _SPEED])
     heading_deg = math.degrees(_wrap(h[last, _HEAD]))
-    length, width = _size(type_name, size)
+    length, width, size_known = _size(type_name, size)
     relative_deg = math.degrees(_wrap(math.radians(heading_deg - target.heading_deg)))
     direction = _direction(heading_deg if not highway else relative_deg, speed)
     vehicle_like = type_name != "pedestrian"
@@ -417,7 +434,7 @@ def _neighbour_facts(slot, h, valid, lane_valid, type_name, size, target: Target
     return NeighbourFacts(
         slot=slot, type=type_name, x=_r(x), y=_r(y), speed=_r(speed), accel=_r(h[last, _ACC], 3),
         heading_deg=_r(heading_deg), vx=_r(vx), vy=_r(vy), length=_r(length), width=_r(width),
-        lane_delta=lane_delta, history_s=_r(kin["history_s"]),
+        lane_delta=lane_delta, history_s=_r(kin["history_s"]), size_known=size_known,
         distance=_r(math.hypot(x, y)), relation=relation, lane=_lane_name(lane_delta),
         direction=direction, gap=_r(gap), rel_speed=_r(rel_speed), closing=_r(closing),
         in_path=bool(in_path), ttc=None if ttc is None else _r(ttc),
@@ -450,6 +467,44 @@ def agent_name(n: AgentFacts) -> str:
     return "the target" if n.slot == 0 else f"{n.type} #{n.slot}"
 
 
+def type_text(type_name: str) -> str:
+    """A type as a noun: "car", ..., "road user of unknown type" (AgentType.UNKNOWN)."""
+    return "road user of unknown type" if type_name == "unknown" else type_name
+
+
+def count_text(k: int, type_name: str) -> str:
+    """"2 cars", "1 truck", "3 of unknown type"."""
+    if type_name == "unknown":
+        return f"{k} of unknown type"
+    return f"{k} {type_name}{'s' if k > 1 else ''}"
+
+
+def size_text(n: AgentFacts) -> str:
+    """"4.5 x 1.8 m", or what is assumed where the source gives no size."""
+    dims = f"{_f(n.length)} x {_f(n.width)} m"
+    return dims if n.size_known else f"size unknown, taken as {dims}"
+
+
+def lane_change_text(t: TargetFacts) -> str | None:
+    """The target's lane change in the history, with its time where known; None if none."""
+    if t.lane_change is None:
+        return None
+    if t.lane_change_ago_s is not None:
+        return f"lane change seen: to the {t.lane_change}, {_f(t.lane_change_ago_s)} s ago"
+    return (f"lane change inferred: to the {t.lane_change} (moved more than half a "
+            f"{LANE_WIDTH_M} m lane; lane ids unknown, so its time is unknown)")
+
+
+def _recent(t: TargetFacts) -> str | None:
+    """Where the target's history is shorter than VELOCITY_WINDOW_S, the span its recent
+    rates come from ("over its whole 0.5 s history"); None when it is not shorter."""
+    if t.history_s >= VELOCITY_WINDOW_S - 1e-6:
+        return None
+    if t.history_s <= 0:
+        return "at t0, no earlier history"
+    return f"over its whole {_f(t.history_s)} s history"
+
+
 def _where(n: NeighbourFacts) -> str:
     along = ("alongside" if n.relation == "alongside"
              else f"{_f(abs(n.y))} m {n.relation}")
@@ -476,14 +531,17 @@ def describe(facts: SceneFacts) -> dict[str, str]:
         lanes = f"lane ids unknown (inferred from {LANE_WIDTH_M} m lanes where needed)"
     road = (f"Road: {facts.road}, {lanes}; sensing range {_f(facts.sensing_m, 0)} m; "
             f"{_f(facts.history_s)} s of history at {_f(facts.rate_hz, 0)} Hz.")
-    target = (f"Target: {t.type} ({_f(t.length)} x {_f(t.width)} m), speed {_f(t.speed, 2)} "
+    recent = _recent(t)
+    accel_mean = (f"last 1 s mean {_sgn(t.accel_mean)}" if recent is None
+                  else f"mean {_sgn(t.accel_mean)} {recent}")
+    target = (f"Target: {type_text(t.type)} ({size_text(t)}), speed {_f(t.speed, 2)} "
               f"m/s (history mean {_f(t.speed_mean, 2)}, range {_f(t.speed_min, 2)}-"
-              f"{_f(t.speed_max, 2)}), acceleration {_sgn(t.accel)} m/s^2 (last 1 s mean "
-              f"{_sgn(t.accel_mean)}), heading {_sgn(t.heading_deg, 1)} deg, lateral speed "
+              f"{_f(t.speed_max, 2)}), acceleration {_sgn(t.accel)} m/s^2 ({accel_mean}), "
+              f"heading {_sgn(t.heading_deg, 1)} deg, lateral speed "
               f"{_sgn(t.vx)} m/s (+ right).")
     if nb:
         agents = "\n".join(
-            f"- {agent_name(n)} ({_f(n.length)} x {_f(n.width)} m): {_where(n)}; speed "
+            f"- {agent_name(n)} ({_body(n)}): {_where(n)}; speed "
             f"{_f(n.speed, 2)} m/s, heading {_sgn(n.heading_deg, 1)} deg, acceleration "
             f"{_sgn(n.accel)} m/s^2; {n.direction}" for n in nb)
         interactions = "\n".join(_interaction_line(n) for n in nb)
@@ -491,8 +549,7 @@ def describe(facts: SceneFacts) -> dict[str, str]:
         agents = (f"- none: no other road users within sensing range "
                   f"({_f(facts.sensing_m, 0)} m).")
         interactions = "- none: the target is alone on the road."
-    counts = ", ".join(f"{k} {name}{'s' if k > 1 else ''}"
-                       for name, k in facts.type_counts.items()) or "none"
+    counts = ", ".join(count_text(k, name) for name, k in facts.type_counts.items()) or "none"
     speeds = [n.speed for n in nb]
     spread = (f"; their speeds {_f(min(speeds))}-{_f(max(speeds))} m/s (mean "
               f"{_f(sum(speeds) / len(speeds))})" if speeds else "")
@@ -511,6 +568,10 @@ def describe(facts: SceneFacts) -> dict[str, str]:
             "horizons": ", ".join(f"{h} s" for h in facts.horizons_s)}
 
 
+def _body(n: NeighbourFacts) -> str:
+    return size_text(n) if n.type != "unknown" else f"type unknown; {size_text(n)}"
+
+
 def _interaction_line(n: NeighbourFacts) -> str:
     closing = (f" (closing {_f(n.closing)} m/s)" if n.closing > 0.05
                else " (opening)" if n.closing < -0.05 else "")
@@ -523,16 +584,16 @@ def _interaction_line(n: NeighbourFacts) -> str:
 
 def _history(facts: SceneFacts) -> str:
     t = facts.target
-    if t.lane_change:
-        lane = f"lane change seen: to the {t.lane_change}, {_f(t.lane_change_ago_s)} s ago"
-    else:
+    lane = lane_change_text(t)
+    if lane is None:
         lane = "no lane change seen" if facts.road == "highway" else "lanes unknown"
     cues = [f"lane-change cue: {t.lane_cue}" if t.lane_cue else "",
             f"turn cue: {t.turn_cue}" if t.turn_cue else ""]
     cue = "; ".join(c for c in cues if c) or "no lane-change or turn cue"
-    return (f"- {lane}; lateral speed {_sgn(t.vx)} m/s over the last 1 s, lateral shift "
+    over = "over the last 1 s" if (recent := _recent(t)) is None else recent
+    return (f"- {lane}; lateral speed {_sgn(t.vx)} m/s {over}, lateral shift "
             f"{_sgn(t.lateral_shift)} m over {_f(t.history_s)} s (+ right)\n"
             f"- yaw rate {_sgn(t.yaw_rate_deg_s, 1)} deg/s, heading change "
             f"{_sgn(t.heading_change_deg, 1)} deg (+ left); speed {_f(t.speed, 2)} m/s, "
             f"history mean {_f(t.speed_mean, 2)} m/s, acceleration {_sgn(t.accel_mean)} "
-            f"m/s^2 over the last 1 s\n- {cue}")
+            f"m/s^2 {over}\n- {cue}")

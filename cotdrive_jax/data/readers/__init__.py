@@ -132,7 +132,7 @@ def _merge(tables: list[TrackTable], path: Path) -> TrackTable:
     out = TrackTable.concat(tables)
     meta = dict(out.meta)
     meta["files"] = files
-    for key in ("recording_names", "commonroad_version"):
+    for key in ("recording_names", "recording_groups", "commonroad_version", "frame"):
         merged: dict = {}
         for t in tables:
             merged.update(t.meta.get(key, {}))

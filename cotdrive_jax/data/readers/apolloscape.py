@@ -9,12 +9,17 @@ one per sample, so `t = frame_id / frame_rate` with `frame_rate` an option (defa
 2.0). Each file is one recording; lane is unknown (-1, lane_sign 0).
 
 Kinematics: speed and acceleration come from the positions (`derive_kinematics`,
-central differences). Heading, our choice (`heading="auto"`): from the positions where
-the agent moves at least `slow_speed` (0.5 m/s; at 2 Hz a few centimetres of position
-noise already make slower headings meaningless), and the file's own heading column
-where it moves slower (so a parked car or a standing pedestrian keeps its annotated
-orientation instead of a held or zero heading). `heading="file"` uses the file's column
-throughout, `heading="derived"` only positions (held through stops).
+central differences). Heading (`heading="auto"`, the default): the heading rule of
+`cotdrive_jax.data.tracks` (module docstring, "Headings") with the file's heading
+column: the path's direction where the agent moves (at least `min_move_m` = 0.5 m over
+1 s), the column only where it agrees with the path within `agree_deg` (15 deg) or where
+the agent never moves (a parked car, a pedestrian standing throughout), and a standing
+agent keeps its last moving heading (its first before it has moved). Real files need
+this: their column is within 30 deg of the direction of motion for only about a third
+of the steps of cars above 2 m/s, so taking it where an agent is slow (as this reader
+did) turned standing agents into turns and rotated their windows at random (issue 14).
+`heading="derived"` is the same rule without the column (a track that never moves
+heads 0); `heading="file"` uses the column as is.
 
 Frame-rate check (`check_rate=True`): derived speeds scale with `frame_rate`, so a wrong
 rate shows in them. The median speed of the moving vehicles (types 1 and 2, rows with a
@@ -38,6 +43,8 @@ import numpy as np
 
 from cotdrive_jax.data import validate as V
 from cotdrive_jax.data.tracks import (
+    HEADING_AGREE_DEG,
+    MIN_MOVE_M,
     AgentType,
     TrackError,
     TrackTable,
@@ -62,8 +69,14 @@ def read_apolloscape(path: str | Path, *, recording: int = 1, frame_rate: float 
                      skip_bad_tracks: bool = False, heading: str = "auto",
                      slow_speed: float = 0.5, check_rate: bool = True,
                      min_vehicle_speed: float = MIN_VEHICLE_SPEED,
-                     max_vehicle_speed: float = MAX_VEHICLE_SPEED) -> TrackTable:
-    """Read one ApolloScape prediction file (one recording) into a TrackTable."""
+                     max_vehicle_speed: float = MAX_VEHICLE_SPEED,
+                     min_move_m: float = MIN_MOVE_M,
+                     agree_deg: float = HEADING_AGREE_DEG) -> TrackTable:
+    """Read one ApolloScape prediction file (one recording) into a TrackTable.
+
+    `slow_speed` (m/s): vehicles slower than this are left out of the frame-rate check.
+    `min_move_m`, `agree_deg`: the heading rule's (tracks.motion_heading).
+    """
     if heading not in ("auto", "file", "derived"):
         raise ValueError(f"heading must be 'auto', 'file' or 'derived', got {heading!r}")
     path = Path(path)
@@ -87,14 +100,11 @@ def read_apolloscape(path: str | Path, *, recording: int = 1, frame_rate: float 
     frame = num["frame_id"][idx]
     t = frame / float(frame_rate)
     x, y = num["x"][idx], num["y"][idx]
-    kin = derive_kinematics(rec, agent, t, x, y)
     file_heading = wrap_angle(num["heading"][idx]).astype(np.float32)
-    if heading == "file":
-        hd = file_heading
-    elif heading == "derived":
-        hd = kin["heading"]
-    else:
-        hd = np.where(kin["speed"] >= slow_speed, kin["heading"], file_heading)
+    kin = derive_kinematics(rec, agent, t, x, y,
+                            heading=None if heading == "derived" else file_heading,
+                            min_move_m=min_move_m, agree_deg=agree_deg)
+    hd = file_heading if heading == "file" else kin["heading"]
     otype = num["object_type"][idx]
     if check_rate:
         _check_rate(path, kin["speed"], otype, float(frame_rate), slow_speed,

@@ -19,8 +19,20 @@ dropped silently; differing states at one time step are a duplicate-frame error.
 Obstacles with set-based predictions only contribute their initial state. Obstacle
 types car/taxi/priorityVehicle/parkedVehicle -> CAR, truck, bus, bicycle, pedestrian,
 motorcycle; others UNKNOWN. length/width from a rectangle shape (a circle gives its
-diameter, other shapes 0). No lane ids (lane -1, lane_sign 0). Each file is one
-recording; `meta["recording_names"]` holds its benchmark id.
+diameter, other shapes 0). Each file is one recording; `meta["recording_names"]` holds
+its benchmark id and `meta["recording_groups"]` its scenario group (the benchmark id
+without its `_<config>_<T|S>-<n>` suffix: `USA_US101-10_1_T-1` and `USA_US101-10_3_T-1`
+are one group, cut from one stretch of the same recording), which splits keep together.
+
+Lanes and frame (lanelets.py): where the file has a lanelet network, each row gets the
+lane number of the lanelet its centre lies in (1 = leftmost, growing to the right,
+lane_sign +1; -1 outside every lanelet) and `direction` 1 or 2 (along or against the
+network's reference chain). `frame="auto"` (default) moves the tracks into the road
+frame (x along the road, y to its left, heading relative to the road) where the network
+is a road, and keeps the map frame where it is not (an intersection); `"road"` insists
+(an error without lanelets or for a network that is not a road), `"map"` never moves
+them. `meta["frame"]` says which frame each recording is in. Without lanelets: lane -1,
+lane_sign 0, map frame.
 
 Time-step check: the median ratio of speeds derived from positions (distance /
 (steps * dt)) to the stored velocities must lie in [0.8, 1.25]; otherwise the file is
@@ -32,18 +44,19 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from cotdrive_jax.data import validate as V
+from cotdrive_jax.data.readers.lanelets import RoadNetwork, parse_lanelets, project
 from cotdrive_jax.data.tracks import (
     AgentType,
     TrackError,
     TrackTable,
     derive_kinematics,
-    wrap_angle,
 )
 
 log = logging.getLogger(__name__)
@@ -55,6 +68,14 @@ TYPES = {"car": AgentType.CAR, "taxi": AgentType.CAR, "priorityvehicle": AgentTy
          "motorcycle": AgentType.MOTORCYCLE}
 FIELDS = ("obstacle_id", "time_step", "x", "y", "orientation", "velocity", "acceleration")
 MIN_SPEED_FOR_DT = 0.5  # m/s
+FRAMES = ("auto", "road", "map")
+# Benchmark ids end in _<map config>_<T|S|I>-<n>: the rest names the recording stretch.
+_GROUP_SUFFIX = re.compile(r"_\d+_[A-Z]+-\d+$")
+
+
+def scenario_group(benchmark_id: str) -> str:
+    """`USA_US101-10_3_T-1` -> `USA_US101-10` (the id itself where it has no suffix)."""
+    return _GROUP_SUFFIX.sub("", benchmark_id) or benchmark_id
 
 
 def _mid(v):
@@ -210,11 +231,14 @@ def _line_of_text(path: Path, needle: bytes) -> int | None:
 
 
 def read_commonroad(path: str | Path, *, recording: int = 1, dt: float | None = None,
-                    skip_bad_tracks: bool = False, engine: str = "auto") -> TrackTable:
+                    skip_bad_tracks: bool = False, engine: str = "auto",
+                    frame: str = "auto") -> TrackTable:
     """Read the dynamic obstacles of one CommonRoad scenario file into a TrackTable."""
     path = Path(path)
     if engine not in ("auto", "commonroad-io", "xml"):
         raise ValueError(f"engine must be 'auto', 'commonroad-io' or 'xml', got {engine!r}")
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     if not path.exists():
         raise TrackError("no such file", path=path)
     if path.stat().st_size == 0:
@@ -295,8 +319,10 @@ def read_commonroad(path: str | Path, *, recording: int = 1, dt: float | None = 
     rec = np.full(len(idx), recording, np.int32)
     agent = num["obstacle_id"][idx].astype(np.int64)
     t = step * use_dt
-    kin = derive_kinematics(rec, agent, t, x, y)
     ori = num["orientation"][idx]
+    # Headings follow the motion (tracks.motion_heading); the orientation column only
+    # where it agrees with the path (NaN orientation = missing).
+    kin = derive_kinematics(rec, agent, t, x, y, heading=ori)
     acc = num["acceleration"][idx]
     obs = head["obstacles"]
     info = [obs.get(int(a), ("unknown", 0.0, 0.0)) for a in np.unique(agent)]
@@ -306,14 +332,15 @@ def read_commonroad(path: str | Path, *, recording: int = 1, dt: float | None = 
                        np.int8)
     len_of = np.array([i[1] for i in info], np.float32)
     wid_of = np.array([i[2] for i in info], np.float32)
+    heading = kin["heading"]
+    road = _road(path, frame, agent, x, y, heading)
     cols = {
         "recording": rec, "agent": agent, "frame": step.astype(np.int64), "t": t,
-        "x": x, "y": y,
-        "heading": np.where(np.isfinite(ori), wrap_angle(np.nan_to_num(ori)),
-                            kin["heading"]),
+        "x": road["x"], "y": road["y"], "heading": road["heading"],
         "speed": np.where(np.isfinite(vel), vel, kin["speed"]),
         "accel": np.where(np.isfinite(acc), acc, kin["accel"]),
-        "lane": np.full(len(idx), -1, np.int32), "lane_sign": np.zeros(len(idx), np.int8),
+        "lane": road["lane"], "lane_sign": road["lane_sign"],
+        "direction": road["direction"],
         "agent_type": type_of[tix] if len(uniq) else np.zeros(0, np.int8),
         "length": len_of[tix] if len(uniq) else np.zeros(0, np.float32),
         "width": wid_of[tix] if len(uniq) else np.zeros(0, np.float32),
@@ -321,10 +348,60 @@ def read_commonroad(path: str | Path, *, recording: int = 1, dt: float | None = 
     meta = {"source": "commonroad", "frame_rate": 1.0 / use_dt,
             "files": {recording: str(path)},
             "recording_names": {recording: head["benchmark_id"]},
+            "recording_groups": {recording: scenario_group(head["benchmark_id"])},
+            "frame": {recording: road["frame"]},
+            **({"lane_markings": {recording: road["markings"]}} if road["markings"] else {}),
             "commonroad_version": {recording: head["version"]},
             "commonroad_engine": used,
             "dt_source": "explicit" if dt is not None else "file", **report}
     return TrackTable(cols, meta)
+
+
+def _road(path: Path, frame: str, agent, x, y, heading) -> dict:
+    """Lanes, directions and (where asked or a road) the road frame of the rows."""
+    n = len(x)
+    out = {"x": x, "y": y, "heading": heading, "lane": np.full(n, -1, np.int32),
+           "lane_sign": np.zeros(n, np.int8), "direction": np.zeros(n, np.int8),
+           "frame": "map", "markings": None}
+    lanelets = parse_lanelets(path)
+    if not lanelets:
+        if frame == "road":
+            raise TrackError("frame='road' needs a lanelet network; the file has no "
+                             "<lanelet>", path=path)
+        return out
+    net = RoadNetwork(lanelets)
+    where = net.locate(x, y)
+    known = where >= 0
+    lid = np.where(known, where, net.ids[0])
+    number = np.array([net.lane_number[int(i)] for i in net.ids], np.int32)
+    dirn = np.array([net.direction[int(i)] for i in net.ids], np.int8)
+    pos = np.searchsorted(net.ids, lid)
+    out["lane"] = np.where(known, number[pos], -1).astype(np.int32)
+    out["lane_sign"] = known.astype(np.int8)
+    # One direction per track: the majority of its rows on lanelets; a track on none
+    # goes by its heading against the direction-1 reference's tangent.
+    row_dir = np.where(known, dirn[pos], 0)
+    _, _, tangent = project(np.c_[x, y], net.references[min(net.references)])
+    against = (np.cos(heading - tangent) < 0).astype(np.float64)
+    uniq, inv = np.unique(agent, return_inverse=True)
+    ones = np.bincount(inv, row_dir == 1, len(uniq))
+    twos = np.bincount(inv, row_dir == 2, len(uniq))
+    mostly_against = np.bincount(inv, against, len(uniq)) > np.bincount(inv) / 2
+    track_dir = np.where(ones > twos, 1, np.where(twos > ones, 2,
+                                                  np.where(mostly_against, 2, 1)))
+    out["direction"] = track_dir[inv].astype(np.int8)
+    is_road = frame != "map" and net.is_road()
+    if frame == "road" and not is_road:
+        raise TrackError("frame='road': the lanelet network is not a road (a lanelet runs "
+                         "more than 30 deg off its reference chain, e.g. an intersection)",
+                         path=path)
+    if is_road:
+        s, d, h = net.to_road(x, y, heading, out["direction"])
+        out.update(x=s, y=d, heading=h.astype(np.float32), frame="road")
+        lines = {int(k): net.lane_lines(k) for k in net.references}
+        out["markings"] = (lines[1] if list(lines) == [1]
+                           else {str(k): v for k, v in lines.items()})
+    return out
 
 
 def _xml_lines(path: Path, obstacle_id: np.ndarray, time_step: np.ndarray) -> np.ndarray:

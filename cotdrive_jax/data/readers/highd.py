@@ -14,7 +14,9 @@ Source conventions (highD format description, v1.0):
 Normalised to the TrackTable frame (travel along +x, +y to the driver's left):
 
 * direction 2: x_w = x_c, y_w = -y_c; direction 1: x_w = -x_c, y_w = y_c. Velocities and
-  accelerations are mirrored the same way; speed = |v|, heading = atan2(v_w),
+  accelerations are mirrored the same way; speed = |v|, heading = atan2(v_w) through
+  the heading rule of `cotdrive_jax.data.tracks` ("Headings": the velocity's direction
+  where it agrees with the path, a standing vehicle keeps its last moving heading),
   accel = a_w projected on the heading (signed).
 * `lane` keeps the raw laneId; `lane_sign` is +1 for direction 2 (a larger id is further
   to the driver's right) and -1 for direction 1 (a larger id is further LEFT).
@@ -47,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from cotdrive_jax.data import validate as V
-from cotdrive_jax.data.tracks import AgentType, TrackError, TrackTable
+from cotdrive_jax.data.tracks import AgentType, TrackError, TrackTable, motion_heading
 
 TRACK_COLUMNS = ("frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity",
                  "xAcceleration", "yAcceleration", "laneId")
@@ -198,6 +200,7 @@ def read_highd(path: str | Path, *, skip_bad_tracks: bool = False,
     # come first, without counting those tracks twice.
     report = V.merge_reports([{"skipped_track_reasons": meta_reasons}, report])
     idx = np.flatnonzero(keep)
+    idx = idx[np.lexsort((num["frame"][idx], keys[idx]))]  # track order, for headings
     cls = cls[idx]
 
     d1 = direction[idx] == 1
@@ -208,8 +211,12 @@ def read_highd(path: str | Path, *, skip_bad_tracks: bool = False,
     yc = num["y"][idx] + 0.5 * h
     vx, vy = sx * num["xVelocity"][idx], sy * num["yVelocity"][idx]
     ax, ay = sx * num["xAcceleration"][idx], sy * num["yAcceleration"][idx]
-    heading = np.arctan2(vy, vx)
     speed = np.hypot(vx, vy)
+    # The velocity's direction is the file's heading column, through the heading rule
+    # (tracks.motion_heading): a standing vehicle (v = 0) keeps its last moving heading
+    # instead of atan2(0, -0) = pi on the mirrored carriageway.
+    heading, _ = motion_heading(keys[idx], num["frame"][idx] / rate, sx * xc, sy * yc,
+                                column=np.where(speed > 0, np.arctan2(vy, vx), np.nan))
     accel = ax * np.cos(heading) + ay * np.sin(heading)
     types = np.zeros(len(idx), np.int8)
     for name, t in CLASS_TYPES.items():

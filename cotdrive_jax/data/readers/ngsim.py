@@ -23,7 +23,9 @@ mean the same for every source: x_w = (Local_Y - v_Length / 2) * 0.3048,
 y_w = -Local_X * 0.3048. `reference="front"` keeps NGSIM's front bumper,
 x_w = Local_Y * 0.3048 (as CS-LSTM's `.mat` files do: they hold front positions).
 Heading comes from the positions
-(`derive_kinematics`); speed and acceleration from v_Vel / v_Acc (ft/s, ft/s^2).
+(`derive_kinematics`: the heading rule of `cotdrive_jax.data.tracks`, "Headings", with
+no column, since NGSIM has none); speed and acceleration from v_Vel / v_Acc (ft/s,
+ft/s^2).
 Lane_ID 1 is the leftmost lane and ids grow to the right (lane_sign = +1). Lanes >= 6
 on US-101 (6 the auxiliary lane, 7 on-ramp, 8 off-ramp) and I-80's lane 7 (on-ramp) are
 kept as they are (CS-LSTM's preprocess_data.m clamps US-101 lanes >= 6 to 6; the

@@ -47,10 +47,12 @@ from cotdrive_jax.text.facts import (
     NeighbourFacts,
     SceneFacts,
     agent_name,
+    count_text,
     traffic_level,
+    type_text,
 )
 
-VERSION = "3"  # bump when the reasoning or its wording changes (part of teacher.version)
+VERSION = "4"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
 MAX_LISTED = 6  # agents named in an answer's lists (most urgent first); the rest counted
 
@@ -523,7 +525,7 @@ def _plural(k: int, word: str) -> str:
 
 
 def _counts(facts: SceneFacts) -> str:
-    return ", ".join(_plural(k, name) for name, k in facts.type_counts.items())
+    return ", ".join(count_text(k, name) for name, k in facts.type_counts.items())
 
 
 def _place(facts: SceneFacts, n: NeighbourFacts) -> str:
@@ -541,8 +543,9 @@ def _ranked(facts: SceneFacts, r: Reasoning) -> list[NeighbourFacts]:
 
 def _background(facts: SceneFacts, r: Reasoning) -> str:
     t = facts.target
-    lines = [f"- the target, {t.type}: {_f(t.speed, 2)} m/s, heading {_sg(t.heading_deg, 1)} "
-             f"deg, acceleration {_sg(t.accel_mean)} m/s^2, lateral speed {_sg(t.vx)} m/s."]
+    lines = [f"- the target, {type_text(t.type)}: {_f(t.speed, 2)} m/s, heading "
+             f"{_sg(t.heading_deg, 1)} deg, acceleration {_sg(t.accel_mean)} m/s^2, lateral "
+             f"speed {_sg(t.vx)} m/s."]
     shown = facts.neighbours[:MAX_LISTED * 2]
     for n in shown:
         where = ("alongside" if n.relation == "alongside" else f"{_f(abs(n.y))} m {n.relation}")
@@ -648,8 +651,11 @@ def _option_text(o: LaneOption, p: AnalyticParams) -> str:
 def _intent_text(facts: SceneFacts, r: Reasoning, p: AnalyticParams) -> str:
     t = facts.target
     if facts.road == "highway":
-        if t.lane_change:
+        if t.lane_change and t.lane_change_ago_s is not None:
             seen = f"changed to the {t.lane_change} lane {_f(t.lane_change_ago_s)} s ago"
+        elif t.lane_change:  # lane ids unknown: inferred from the shift, time unknown
+            seen = (f"moved {_sg(t.lateral_shift)} m, more than half a lane: a change to "
+                    f"the {t.lane_change} lane (lane ids unknown, its time unknown)")
         else:
             seen = "no lane change in the history"
         head = f"History: {seen}; lateral speed {_sg(t.vx)} m/s (+ right)."
@@ -713,9 +719,14 @@ def _risk_answer(facts: SceneFacts, r: Reasoning) -> str:
 
 def _lateral_why(facts: SceneFacts, r: Reasoning, p: AnalyticParams) -> str:
     t = facts.target
-    if r.lateral_why == "lane change seen":
+    if r.lateral_why == "lane change seen" and t.lane_change_ago_s is not None:
         return (f"{r.lateral}: the target changed to the {t.lane_change} lane "
                 f"{_f(t.lane_change_ago_s)} s ago, within the 4 s window")
+    if r.lateral_why == "lane change seen":  # lane ids unknown: its time is unknown too
+        return (f"{r.lateral}: the target moved {_sg(t.lateral_shift)} m over its "
+                f"{_f(t.history_s)} s history, more than half a lane: a change to the "
+                f"{t.lane_change} lane (lane ids unknown)"
+                f"{', within the 4 s window' if t.history_s <= 4.0 else ''}")
     if r.lateral_why in ("lateral drift", "slight drift, plausible"):
         strength = "" if r.lateral_why == "lateral drift" else " (slight, and MOBIL finds it safe)"
         return (f"{r.lateral}: lateral speed {_sg(t.vx)} m/s toward the {r.lateral} "
@@ -764,7 +775,7 @@ def annotation_text(facts: SceneFacts, r: Reasoning) -> str:
     else:
         who = f"no other road users within {_f(facts.sensing_m, 0)} m"
     scene = (f"{facts.road}, {who}, {traffic_level(facts)} traffic ({_f(facts.density)} "
-             f"{facts.density_unit}); target {t.type} at {_f(t.speed)} m/s, "
+             f"{facts.density_unit}); target {type_text(t.type)} at {_f(t.speed)} m/s, "
              f"{_sg(t.accel_mean, 1)} m/s^2.")
     if r.leader is not None:
         inter = (f"follows {agent_name(r.leader)}{' (cutting in)' if r.leader.cut_in else ''} "

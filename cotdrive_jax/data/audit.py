@@ -1,0 +1,248 @@
+"""Checks of prepared windows against their own trajectories: leakage, copies, labels.
+
+    python -m cotdrive_jax.data.audit DIR [--json OUT]
+
+A split is only a fair test when nothing the model is tested on was an input in
+training. Every window names its points: the target's and neighbours' history steps
+(inputs) and the target's future steps (what is predicted). A point is keyed by its
+content: agent id, task time step and world position rounded to `POSITION_GRID_M`, not by
+recording, so a recording duplicated under a second file name is caught too.
+
+Figures, per split (units: fractions of windows or points, metres):
+
+- `leak_points`: the fraction of the split's distinct future points that are input
+  points (target or neighbour history) of some train window. 0 for a leak-free split.
+- `leak_windows_any` / `leak_windows_all`: windows with at least one / every valid
+  future point among the train inputs.
+- `copies`: windows whose target, t0 step and origin equal a train window's (an exact
+  copy, e.g. from a duplicated recording).
+- `standing` / `standing_turns`: targets whose path over the valid history and future
+  is below `STANDING_PATH_M`, and how many of those carry a left/right label.
+- `sideways` / `sideways_keep`: targets whose last valid future point lies more than
+  `HALF_LANE_M` to either side of the target frame's forward axis, and how many of
+  those are labelled keep.
+- `history_ahead`: moving targets (speed >= `MOVING_MPS` at t0) whose history does not
+  lie behind them (mean history forward coordinate >= 0): a wrong frame rotation.
+
+Memory: the train input keys (8 bytes per distinct point) plus one shard at a time.
+`LeakageCheck` is the same point check as a streaming accumulator for `prepare`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from cotdrive_jax.data import store
+from cotdrive_jax.data.labels import HALF_LANE_M, KEEP
+from cotdrive_jax.data.splits import splitmix64
+from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, TaskSpec
+from cotdrive_jax.io_utils import write_json
+
+POSITION_GRID_M = 0.05  # world positions are keyed on this grid (metres; float32
+# offsets keep ~1e-5 m, so true copies agree, and a same-id vehicle elsewhere does not)
+STANDING_PATH_M = 1.0  # a target moving less than this over its window stands still
+MOVING_MPS = 2.0  # "moving" for the history-behind check (m/s at t0)
+
+
+def world_xy(local: np.ndarray, origin: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Target-frame (right, forward) points (W, ..., 2) -> world x, y (float64).
+
+    Inverse of windows._rotate_into_target_frame: forward = (cos t, sin t) and right =
+    (sin t, -cos t) in world coordinates, so world = origin + right * r + forward * f.
+    """
+    extra = local.ndim - 2
+    shape = (len(theta),) + (1,) * extra
+    c = np.cos(theta.astype(np.float64)).reshape(shape)
+    s = np.sin(theta.astype(np.float64)).reshape(shape)
+    r, f = local[..., 0].astype(np.float64), local[..., 1].astype(np.float64)
+    ox = origin[:, 0].reshape(shape)
+    oy = origin[:, 1].reshape(shape)
+    return np.stack([ox + r * s + f * c, oy - r * c + f * s], -1)
+
+
+def point_keys(agent: np.ndarray, step: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """uint64 content key of (agent id, task step, world position on the grid)."""
+    gx = np.round(xy[..., 0] / POSITION_GRID_M).astype(np.int64)
+    gy = np.round(xy[..., 1] / POSITION_GRID_M).astype(np.int64)
+    h = splitmix64(np.asarray(agent, np.int64).astype(np.uint64))
+    for part in (step, gx, gy):
+        h = splitmix64(h ^ np.asarray(part, np.int64).astype(np.uint64))
+    return h
+
+
+def _t0_step(windows: dict, rate_hz: float) -> np.ndarray:
+    return np.round(windows["t0"] * rate_hz).astype(np.int64)
+
+
+def input_keys(windows: dict, task: TaskSpec) -> np.ndarray:
+    """Distinct keys of every valid history point (target and neighbours)."""
+    if len(windows["lat"]) == 0:
+        return np.zeros(0, np.uint64)
+    h = task.hist_steps
+    ids = np.concatenate([windows["agent_id"][:, None], windows["neighbour_id"]], 1)
+    step = _t0_step(windows, task.rate_hz)[:, None, None] + np.arange(-(h - 1), 1)
+    xy = world_xy(windows["hist"][..., :2], windows["origin"], windows["theta"])
+    keys = point_keys(np.broadcast_to(ids[:, :, None], step.shape[:1] + ids.shape[1:] + (h,)),
+                      np.broadcast_to(step, ids.shape + (h,)), xy)
+    return np.unique(keys[windows["hist_valid"]])
+
+
+def future_keys(windows: dict, task: TaskSpec) -> np.ndarray:
+    """(W, F) keys of the target's future points (masked ones are arbitrary)."""
+    f = task.fut_steps
+    step = _t0_step(windows, task.rate_hz)[:, None] + np.arange(1, f + 1)
+    xy = world_xy(windows["fut"], windows["origin"], windows["theta"])
+    return point_keys(np.broadcast_to(windows["agent_id"][:, None], step.shape), step, xy)
+
+
+def copy_keys(windows: dict, task: TaskSpec) -> np.ndarray:
+    """(W,) key of (target, t0 step, origin): equal keys are the same window."""
+    return point_keys(windows["agent_id"], _t0_step(windows, task.rate_hz),
+                      windows["origin"])
+
+
+class LeakageCheck:
+    """Streaming: add windows of any split (a `split` field); `result()` gives the
+    fraction of distinct val / test future points that are train input points."""
+
+    def __init__(self, task: TaskSpec):
+        self.task = task
+        self.train = np.zeros(0, np.uint64)
+        self.future = {name: np.zeros(0, np.uint64) for name in SPLITS[1:]}
+
+    def add(self, windows: dict) -> None:
+        split = windows["split"]
+        train = {k: v[split == 0] for k, v in windows.items()}
+        self.train = np.union1d(self.train, input_keys(train, self.task))
+        for i, name in enumerate(SPLITS[1:], start=1):
+            part = {k: v[split == i] for k, v in windows.items()}
+            if len(part["lat"]):
+                fk = future_keys(part, self.task)[part["fut_valid"]]
+                self.future[name] = np.union1d(self.future[name], fk)
+
+    def result(self) -> dict[str, float]:
+        out = {}
+        for name, fk in self.future.items():
+            out[name] = float(np.isin(fk, self.train).mean()) if len(fk) else 0.0
+        return out
+
+
+def _path_length(windows: dict) -> np.ndarray:
+    """Metres travelled by the target over its valid history and future."""
+    hv = windows["hist_valid"][:, 0]
+    pts = np.concatenate([windows["hist"][:, 0, :, :2],
+                          windows["fut"]], 1).astype(np.float64)
+    valid = np.concatenate([hv, windows["fut_valid"]], 1)
+    step = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
+    return (step * (valid[:, 1:] & valid[:, :-1])).sum(-1)
+
+
+def label_checks(windows: dict) -> dict[str, int]:
+    """Counts of windows whose labels or frame disagree with their own trajectory."""
+    lat = windows["lat"]
+    fv = windows["fut_valid"]
+    has_fut = fv.any(-1)
+    last = np.where(has_fut, fv.shape[1] - 1 - np.argmax(fv[:, ::-1], -1), 0)
+    end_right = windows["fut"][np.arange(len(lat)), last, 0] * has_fut
+    sideways = np.abs(end_right) > HALF_LANE_M
+    standing = _path_length(windows) < STANDING_PATH_M
+    hv = windows["hist_valid"][:, 0]
+    hist_fwd = (windows["hist"][:, 0, :, 1] * hv).sum(-1) / np.maximum(hv.sum(-1), 1)
+    speed0 = windows["hist"][:, 0, -1, 3]
+    moving = (speed0 >= MOVING_MPS) & (hv.sum(-1) >= 2)
+    return {
+        "windows": int(len(lat)),
+        "standing": int(standing.sum()),
+        "standing_turns": int((standing & (lat != KEEP)).sum()),
+        "sideways": int(sideways.sum()),
+        "sideways_keep": int((sideways & (lat == KEEP)).sum()),
+        "moving": int(moving.sum()),
+        "history_ahead": int((moving & (hist_fwd >= 0)).sum()),
+    }
+
+
+def audit(root: str | Path) -> dict:
+    """The module docstring's figures for a prepared directory, per split."""
+    meta = store.load_meta(root)
+    task = store.task_from_meta(meta)
+    train_inputs = np.zeros(0, np.uint64)
+    train_copies = np.zeros(0, np.uint64)
+    report: dict = {}
+    for part in store.iter_split(root, "train"):
+        if part:
+            train_inputs = np.union1d(train_inputs, input_keys(part, task))
+            train_copies = np.union1d(train_copies, copy_keys(part, task))
+    for name in SPLITS:
+        fig = {"windows": 0, "lat": dict.fromkeys(LATERAL, 0),
+               "lon": dict.fromkeys(LONGITUDINAL, 0)}
+        fut_points = np.zeros(0, np.uint64)
+        leak_any = leak_all = copies = 0
+        checks: dict[str, int] = {}
+        for part in store.iter_split(root, name):
+            if not part or len(part["lat"]) == 0:
+                continue
+            for kind, names in (("lat", LATERAL), ("lon", LONGITUDINAL)):
+                for i, n in enumerate(names):
+                    fig[kind][n] += int((part[kind] == i).sum())
+            for k, v in label_checks(part).items():
+                checks[k] = checks.get(k, 0) + v
+            if name != "train":
+                fk = future_keys(part, task)
+                fv = part["fut_valid"]
+                hit = np.isin(fk, train_inputs) & fv
+                leak_any += int(hit.any(-1).sum())
+                leak_all += int((hit.sum(-1) == fv.sum(-1))[fv.any(-1)].sum())
+                fut_points = np.union1d(fut_points, fk[fv])
+                copies += int(np.isin(copy_keys(part, task), train_copies).sum())
+        fig.update(checks)
+        fig["windows"] = checks.get("windows", 0)
+        if name != "train":
+            n = max(fig["windows"], 1)
+            fig["leak_points"] = (float(np.isin(fut_points, train_inputs).mean())
+                                  if len(fut_points) else 0.0)
+            fig["leak_windows_any"] = leak_any / n
+            fig["leak_windows_all"] = leak_all / n
+            fig["copies"] = copies / n
+        report[name] = fig
+    return report
+
+
+def format_report(report: dict) -> str:
+    """A plain-text table of `audit`'s figures."""
+    lines = []
+    head = (f"{'split':<6}{'windows':>9}  {'lat keep/left/right':<22}{'leak pts':>9}"
+            f"{'leak win':>9}{'copies':>8}{'standing turns':>16}{'sideways keep':>15}"
+            f"{'hist ahead':>12}")
+    lines.append(head)
+    for name, fig in report.items():
+        lat = "/".join(str(fig["lat"][n]) for n in LATERAL)
+        leak = (f"{fig['leak_points']:>9.1%}{fig['leak_windows_any']:>9.1%}"
+                f"{fig['copies']:>8.1%}" if "leak_points" in fig else f"{'-':>9}{'-':>9}{'-':>8}")
+        lines.append(
+            f"{name:<6}{fig['windows']:>9}  {lat:<22}{leak}"
+            f"{_ratio(fig, 'standing_turns', 'standing'):>16}"
+            f"{_ratio(fig, 'sideways_keep', 'sideways'):>15}"
+            f"{_ratio(fig, 'history_ahead', 'moving'):>12}")
+    return "\n".join(lines)
+
+
+def _ratio(fig: dict, part: str, whole: str) -> str:
+    return f"{fig.get(part, 0)}/{fig.get(whole, 0)}"
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("root", help="a prepared windows directory")
+    p.add_argument("--json", default=None, help="also write the figures here")
+    args = p.parse_args(argv)
+    report = audit(args.root)
+    print(format_report(report))
+    if args.json:
+        write_json(args.json, report)
+
+
+if __name__ == "__main__":
+    main()
