@@ -33,6 +33,7 @@ class Vehicle:
     first_step: int = 0
     kind: str = "car"
     size: tuple[float, float] = (4.5, 1.8)
+    oncoming: bool = False  # on the other carriageway, driving towards s = 0
 
 
 def keep_lane(lane: float):
@@ -60,7 +61,8 @@ def _points(xs, ys) -> str:
                    for x, y in zip(xs, ys, strict=True))
 
 
-def _lanelet_xml(lid, left, right, *, adj_left=None, adj_right=None, pred=None, succ=None):
+def _lanelet_xml(lid, left, right, *, adj_left=None, adj_right=None, pred=None, succ=None,
+                 left_dir="same"):
     parts = [f'  <lanelet id="{lid}">',
              f"    <leftBound>{_points(*left)}</leftBound>",
              f"    <rightBound>{_points(*right)}</rightBound>"]
@@ -69,14 +71,14 @@ def _lanelet_xml(lid, left, right, *, adj_left=None, adj_right=None, pred=None, 
     if succ is not None:
         parts.append(f'    <successor ref="{succ}"/>')
     if adj_left is not None:
-        parts.append(f'    <adjacentLeft ref="{adj_left}" drivingDir="same"/>')
+        parts.append(f'    <adjacentLeft ref="{adj_left}" drivingDir="{left_dir}"/>')
     if adj_right is not None:
         parts.append(f'    <adjacentRight ref="{adj_right}" drivingDir="same"/>')
     parts.append("  </lanelet>")
     return "\n".join(parts)
 
 
-def _network(lanes: int, angle_deg: float, offset, ramp: bool) -> str:
+def _network(lanes: int, angle_deg: float, offset, ramp: bool, oncoming: int) -> str:
     out = []
     cut = LENGTH / 2
 
@@ -84,13 +86,27 @@ def _network(lanes: int, angle_deg: float, offset, ramp: bool) -> str:
         s = np.linspace(s_a, s_b, 6)
         pts = [_place(v, lat, angle_deg, offset) for v in s]
         return [p[0] for p in pts], [p[1] for p in pts]
+    # The other carriageway, left of the median (lat > 0), driven towards s = 0: its
+    # lane k spans lat (k-1..k) * LANE_W, its left bound on the median side.
+    for k in range(1, oncoming + 1):
+        left_lat, right_lat = (k - 1) * LANE_W, k * LANE_W
+        for part, (a, b) in enumerate(((LENGTH, cut), (cut, 0.0))):
+            lid = 700 + 10 * k + part
+            out.append(_lanelet_xml(
+                lid, bound(left_lat, a, b), bound(right_lat, a, b),
+                adj_left=700 + 10 * (k - 1) + part if k > 1 else 100 + (1 - part),
+                left_dir="same" if k > 1 else "opposite",
+                adj_right=700 + 10 * (k + 1) + part if k < oncoming else None,
+                pred=lid - 1 if part else None, succ=lid + 1 if not part else None))
     for k in range(1, lanes + 1):
         left_lat, right_lat = -(k - 1) * LANE_W, -k * LANE_W
         for part, (a, b) in enumerate(((0.0, cut), (cut, LENGTH))):
             lid = 100 * k + part
             out.append(_lanelet_xml(
                 lid, bound(left_lat, a, b), bound(right_lat, a, b),
-                adj_left=100 * (k - 1) + part if k > 1 else None,
+                adj_left=(100 * (k - 1) + part if k > 1
+                          else (710 + (1 - part) if oncoming else None)),
+                left_dir="same" if k > 1 else "opposite",
                 adj_right=(100 * (k + 1) + part if k < lanes
                            else (900 + part if ramp and part == 1 else None)),
                 pred=lid - 1 if part else None, succ=lid + 1 if not part else None))
@@ -107,8 +123,12 @@ def _network(lanes: int, angle_deg: float, offset, ramp: bool) -> str:
 def _obstacle(v: Vehicle, dt: float, angle_deg: float, offset) -> str:
     k = np.arange(v.first_step, v.first_step + v.steps)
     t = k * dt
-    s = v.s0 + v.speed * t
-    lat = -(v.lane_at(t) - 0.5) * LANE_W  # metres left of the road's left edge
+    if v.oncoming:  # lanes count from the median the other way
+        s = v.s0 - v.speed * t
+        lat = (v.lane_at(t) - 0.5) * LANE_W
+    else:
+        s = v.s0 + v.speed * t
+        lat = -(v.lane_at(t) - 0.5) * LANE_W  # metres left of the road's left edge
     xy = [_place(a, b, angle_deg, offset) for a, b in zip(s, lat, strict=True)]
     x = np.array([p[0] for p in xy])
     y = np.array([p[1] for p in xy])
@@ -136,11 +156,12 @@ def _obstacle(v: Vehicle, dt: float, angle_deg: float, offset) -> str:
 def write_road(path: str | Path, vehicles: list[Vehicle], *, lanes: int = 3,
                angle_deg: float = 0.0, offset=(0.0, 0.0), dt: float = 0.1,
                benchmark_id: str = "USA_Test-1_1_T-1", ramp: bool = True,
-               lanelets: bool = True) -> Path:
-    """A 2020a scenario file of a straight multi-lane road (see the module docstring)."""
+               lanelets: bool = True, oncoming: int = 0) -> Path:
+    """A 2020a scenario file of a straight multi-lane road (see the module docstring);
+    `oncoming` lanes of a second carriageway beyond the median, driven the other way."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    net = _network(lanes, angle_deg, offset, ramp) if lanelets else ""
+    net = _network(lanes, angle_deg, offset, ramp, oncoming) if lanelets else ""
     obs = "\n".join(_obstacle(v, dt, angle_deg, offset) for v in vehicles)
     p.write_text(f"""<?xml version='1.0' encoding='UTF-8'?>
 <commonRoad timeStepSize="{dt}" commonRoadVersion="2020a" author="cotdrive tests"

@@ -85,6 +85,26 @@ def test_lanes_come_from_the_lanelets_and_the_ramp_takes_its_successors_number(t
     assert t.meta["recording_groups"] == {1: "USA_Test-1"}
 
 
+def test_two_carriageways_each_drive_plus_x_with_their_own_lanes(tmp_path):
+    away = [CF.Vehicle(501, 380.0, 20.0, CF.change_lane(1, 2, at_s=7.5), oncoming=True),
+            CF.Vehicle(502, 330.0, 18.0, CF.keep_lane(2), oncoming=True)]
+    path = CF.write_road(tmp_path / "s.xml", CF.traffic(seed=7) + away, oncoming=2,
+                         angle_deg=30.0)
+    t = read_source("commonroad", path)
+    direction = {a: set(t["direction"][t["agent"] == a].tolist()) for a in (1, 501, 502)}
+    assert direction == {1: {1}, 501: {2}, 502: {2}}
+    assert set(t["lane"][t["agent"] == 502].tolist()) == {2}
+    assert (np.cos(t["heading"][t["speed"] > 1]) > 0.9).all()  # +x on both sides
+    w = make_windows(t, HIGHWAY, seed=0, split_by="agent")
+    lat = _lat(w)
+    mine = w["agent_id"] == 501
+    near = np.abs(w["t0"][mine] - 7.5) < 3.9
+    assert near.sum() > 10 and (lat[mine][near] == "right").all()  # away from the median
+    # Neighbours never come from the other carriageway.
+    ids = w["neighbour_id"][w["agent_id"] < 500]
+    assert not np.isin(ids, [501, 502]).any()
+
+
 def test_highway_input_without_lanes_is_refused_in_one_line(tmp_path, capsys):
     path = CF.write_road(tmp_path / "src" / "s.xml", CF.traffic(), lanelets=False)
     with pytest.raises(ValueError, match="no lane ids"):

@@ -16,8 +16,8 @@ Figures, per split (units: fractions of windows or points, metres):
   future point among the train inputs.
 - `copies`: windows whose target, t0 step and origin equal a train window's (an exact
   copy, e.g. from a duplicated recording).
-- `standing` / `standing_turns`: targets whose path over the valid history and future
-  is below `STANDING_PATH_M`, and how many of those carry a left/right label.
+- `standing` / `standing_turns`: targets that stay within `STANDING_PATH_M` of their t0
+  position over the valid history and future, and how many carry a left/right label.
 - `sideways` / `sideways_keep`: targets whose last valid future point lies more than
   `HALF_LANE_M` to either side of the target frame's forward axis, and how many of
   those are labelled keep.
@@ -36,14 +36,14 @@ from pathlib import Path
 import numpy as np
 
 from cotdrive_jax.data import store
-from cotdrive_jax.data.labels import HALF_LANE_M, KEEP
+from cotdrive_jax.data.labels import HALF_LANE_M, KEEP, path_extent
 from cotdrive_jax.data.splits import splitmix64
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, TaskSpec
 from cotdrive_jax.io_utils import write_json
 
 POSITION_GRID_M = 0.05  # world positions are keyed on this grid (metres; float32
 # offsets keep ~1e-5 m, so true copies agree, and a same-id vehicle elsewhere does not)
-STANDING_PATH_M = 1.0  # a target moving less than this over its window stands still
+STANDING_PATH_M = 1.0  # within this of its t0 position all window long: standing
 MOVING_MPS = 2.0  # "moving" for the history-behind check (m/s at t0)
 
 
@@ -130,14 +130,12 @@ class LeakageCheck:
         return out
 
 
-def _path_length(windows: dict) -> np.ndarray:
-    """Metres travelled by the target over its valid history and future."""
-    hv = windows["hist_valid"][:, 0]
-    pts = np.concatenate([windows["hist"][:, 0, :, :2],
-                          windows["fut"]], 1).astype(np.float64)
-    valid = np.concatenate([hv, windows["fut_valid"]], 1)
-    step = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
-    return (step * (valid[:, 1:] & valid[:, :-1])).sum(-1)
+def _path_extent(windows: dict) -> np.ndarray:
+    """Metres from the target's t0 position to its farthest valid history or future
+    point (labels.path_extent, the measure of the standing rule)."""
+    pts = np.concatenate([windows["hist"][:, 0, :, :2], windows["fut"]], 1)
+    valid = np.concatenate([windows["hist_valid"][:, 0], windows["fut_valid"]], 1)
+    return path_extent(pts[..., 0], pts[..., 1], valid)
 
 
 def label_checks(windows: dict) -> dict[str, int]:
@@ -148,7 +146,7 @@ def label_checks(windows: dict) -> dict[str, int]:
     last = np.where(has_fut, fv.shape[1] - 1 - np.argmax(fv[:, ::-1], -1), 0)
     end_right = windows["fut"][np.arange(len(lat)), last, 0] * has_fut
     sideways = np.abs(end_right) > HALF_LANE_M
-    standing = _path_length(windows) < STANDING_PATH_M
+    standing = _path_extent(windows) < STANDING_PATH_M
     hv = windows["hist_valid"][:, 0]
     hist_fwd = (windows["hist"][:, 0, :, 1] * hv).sum(-1) / np.maximum(hv.sum(-1), 1)
     speed0 = windows["hist"][:, 0, -1, 3]
