@@ -120,10 +120,14 @@ def test_chunks_and_shards_hold_the_same_windows(tmp_path):
                                 out=tmp_path / "whole", split_by="agent")
     small = prepare_mod.prepare(source="ngsim", path=src, task="highway", split_by="agent",
                                 out=tmp_path / "small", chunk_rows=50, shard_windows=40)
-    assert small["shards"]["train"] > 1 and whole["shards"]["train"] == 1
     assert small["counts"] == whole["counts"] and small["labels"] == whole["labels"]
     assert sorted(p.name for p in (tmp_path / "whole" / "windows").iterdir()) == [
-        "test.npz", "train.npz", "val.npz"]
+        "test", "train", "val"]
+    assert sorted(p.name for p in (tmp_path / "whole" / "windows" / "train").iterdir()
+                  if p.suffix == ".npy")[:3] == ["agent_id.npy", "agent_size.npy",
+                                                 "agent_type.npy"]
+    shards = list((tmp_path / "small" / "tfds").glob("*-train.array_record-*"))
+    assert len(shards) == -(-small["counts"]["train"] // 40) > 1  # many tiny shards
     from cotdrive_jax.data.tfds_builders import load_tfds_source
 
     for split in ("train", "val", "test"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -88,7 +89,7 @@ def test_build_replaces_atomically(tmp_path, task):
     out = tfds_builders.build_tfds(root)
     assert len(tfds_builders.load_tfds_source(out, "test")) == 3
     # A failing rebuild (a split is missing) leaves the previous build intact.
-    store.split_path(root, "val").unlink()
+    shutil.rmtree(store.split_dir(root, "val"))
     with pytest.raises(FileNotFoundError):
         tfds_builders.build_tfds(root)
     assert len(tfds_builders.load_tfds_source(out, "val")) == 2

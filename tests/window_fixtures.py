@@ -98,7 +98,7 @@ def lane_markings_for(recording: int = 1) -> dict:
 def write_prepared(root: str | Path, task: tasks_lib.TaskSpec,
                    counts: dict[str, int] | None = None, *, seed: int = 0,
                    lane_markings: dict | None = None) -> Path:
-    """A prepared directory (windows/{split}.npz + meta.json) of random windows."""
+    """A prepared directory (windows/{split}/*.npy + meta.json) of random windows."""
     root = Path(root)
     counts = counts or {"train": 40, "val": 10, "test": 12}
     for i, (split, n) in enumerate(counts.items()):

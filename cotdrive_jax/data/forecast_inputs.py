@@ -1,6 +1,6 @@
 """Prepared windows + cached text features -> the forecaster's batches.
 
-    src = forecast_source(windows_dir, text_dir, "train")   # an ArraySource
+    src = forecast_source(windows_dir, text_dir, "train")   # memory-mapped, picklable
     loader = pipeline.make_loader(src, batch_size=64, shuffle=True, seed=0)
 
 A batch holds the window fields the model and the losses read (MODEL_FIELDS, leading
@@ -36,9 +36,48 @@ MODEL_FIELDS = ("hist", "hist_valid", "lane_valid", "agent_valid", "agent_type",
 TEXT_FIELDS = ("text_feat", "text_valid")
 
 
+class FeatureColumn:
+    """text_feat of N windows, read from a memory-mapped (rows, D) feature table on demand.
+
+    Indexing (an integer array, a slice or an int) gives float32 rows with zeros where
+    the table has NaN (no annotation) or ends before the window; `np.asarray` makes the
+    whole column (chunk by chunk). The table stays on disk: 6M windows of 384-d features
+    are 9 GB, which a training process must not hold.
+    """
+
+    def __init__(self, table: np.ndarray, num_windows: int):
+        self.table, self.n = table, int(num_windows)
+        self.shape = (self.n, int(table.shape[1]))
+        self.dtype = np.dtype(np.float32)
+        self.ndim = 2
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, index) -> np.ndarray:
+        idx = np.arange(self.n)[index]
+        scalar = np.ndim(idx) == 0
+        idx = np.atleast_1d(idx)
+        out = np.zeros((len(idx), self.shape[1]), np.float32)
+        inside = idx < len(self.table)
+        if inside.any():
+            rows = np.asarray(self.table[idx[inside]], np.float32)
+            ok = np.isfinite(rows).all(1)
+            out[np.flatnonzero(inside)[ok]] = rows[ok]
+        return out[0] if scalar else out
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.concatenate([self[s:s + 65_536] for s in range(0, max(self.n, 1), 65_536)]
+                             ) if self.n else np.zeros(self.shape, np.float32)
+        return out.astype(dtype) if dtype is not None else out
+
+
 def text_features(text_dir: str | Path, split: str, num_windows: int, *,
-                  slug: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(text_feat (N, D) float32 with zeros where missing, text_valid (N,) bool)."""
+                  slug: str | None = None) -> tuple[FeatureColumn | np.ndarray, np.ndarray]:
+    """(text_feat (N, D) float32 with zeros where missing, text_valid (N,) bool).
+
+    text_feat is a `FeatureColumn` over the memory-mapped table (rows read on demand);
+    text_valid is read in chunks (N bools)."""
     from cotdrive_jax.text.features import load_features
 
     base = Path(text_dir) / "features"
@@ -47,7 +86,7 @@ def text_features(text_dir: str | Path, split: str, num_windows: int, *,
         raise FileNotFoundError(f"{base / slug}: no features for data.feature_slug={slug!r}; "
                                 f"{base} holds {found or 'none'}")
     try:
-        table = np.asarray(load_features(text_dir, split, slug=slug or None), np.float32)
+        table = load_features(text_dir, split, slug=slug or None, mmap=True)
     except FileNotFoundError:
         # A text dataset built for some splits only (build_dataset --split ...): this
         # split's windows are unannotated. Training without any train features would
@@ -65,12 +104,11 @@ def text_features(text_dir: str | Path, split: str, num_windows: int, *,
     if len(table) > num_windows:
         raise ValueError(f"{text_dir}: {split} features have {len(table)} rows but the split "
                          f"has {num_windows} windows: text and windows do not belong together")
-    feat = np.zeros((num_windows, table.shape[1]), np.float32)
     valid = np.zeros(num_windows, bool)
-    ok = np.isfinite(table).all(1)
-    feat[: len(table)][ok] = table[ok]
-    valid[: len(table)] = ok
-    return feat, valid
+    for s in range(0, len(table), 65_536):
+        rows = table[s:s + 65_536]
+        valid[s:s + len(rows)] = np.isfinite(rows).all(1)
+    return FeatureColumn(table, num_windows), valid
 
 
 def _feature_dim(text_dir: str | Path, slug: str | None) -> int:
@@ -99,10 +137,32 @@ def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split:
     return out
 
 
+class ForecastSource(ArraySource):
+    """An ArraySource over `forecast_arrays(...)`: memory-mapped window fields and text
+    features read on demand. It pickles as its arguments, so a grain worker process
+    reopens the files instead of receiving arrays."""
+
+    def __init__(self, windows_dir: str | Path, text_dir: str | Path | None, split: str,
+                 **kw):
+        super().__init__(forecast_arrays(windows_dir, text_dir, split, **kw))
+        self._args = (str(windows_dir), None if text_dir is None else str(text_dir), split,
+                      kw)
+
+    def __getstate__(self):
+        return {"_args": self._args}
+
+    def __setstate__(self, state):
+        windows_dir, text_dir, split, kw = state["_args"]
+        self.__init__(windows_dir, text_dir, split, **kw)
+
+    def __repr__(self) -> str:
+        return f"ForecastSource({self._args[0]}:{self._args[2]}, {len(self)} windows)"
+
+
 def forecast_source(windows_dir: str | Path, text_dir: str | Path | None, split: str,
-                    **kw) -> ArraySource:
-    """An ArraySource over `forecast_arrays(...)` (in memory)."""
-    return ArraySource(forecast_arrays(windows_dir, text_dir, split, **kw))
+                    **kw) -> ForecastSource:
+    """A `ForecastSource` of the split (memory-mapped; pickles as its arguments)."""
+    return ForecastSource(windows_dir, text_dir, split, **kw)
 
 
 def task_of(windows_dir: str | Path) -> tasks_lib.TaskSpec:
@@ -130,8 +190,9 @@ def spread_subset(arrays: dict[str, np.ndarray], limit: int) -> dict[str, np.nda
     """`limit` windows spread evenly over the split (all of them when limit is 0 or more
     than there are): a quick validation that still sees every part of the recordings."""
     n = len(next(iter(arrays.values())))
-    if not limit or limit >= n:
-        return arrays
+    if not limit or limit >= n:  # every window: columns read on demand are read here
+        return {k: v if isinstance(v, np.ndarray) else np.asarray(v)
+                for k, v in arrays.items()}
     idx = np.linspace(0, n - 1, int(limit)).round().astype(np.int64)
     return {k: v[idx] for k, v in arrays.items()}
 

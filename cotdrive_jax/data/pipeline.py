@@ -1,6 +1,6 @@
 """grain input pipeline: prepared windows -> fixed-shape numpy batches.
 
-    source = ArraySource.from_dir(DIR, "train")          # in memory, from the npz
+    source = ArraySource.from_dir(DIR, "train")          # memory-mapped store files
     source = tfds_builders.load_tfds_source(DIR / "tfds", "train")   # or ArrayRecord
     loader = make_loader(source, batch_size=64, shuffle=True, seed=0)
     it = iter(loader)                                    # a grain.DatasetIterator
@@ -81,13 +81,16 @@ class ArraySource:
             raise ValueError(f"arrays differ in length: {lengths}")
         if task is not None:
             _check_schema(arrays, task)
-        self._arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+        # Arrays (memory maps included) as they are; array-likes that read on demand
+        # (forecast_inputs.FeatureColumn) stay lazy.
+        self._arrays = {k: np.ascontiguousarray(v) if isinstance(v, np.ndarray)
+                        and not isinstance(v, np.memmap) else v for k, v in arrays.items()}
         self._len = next(iter(lengths.values()))
         self._dir: tuple[str, str] | None = None
 
     @classmethod
     def from_dir(cls, root: str | os.PathLike, split: str) -> ArraySource:
-        """The windows of `root/windows/{split}.npz`, checked against meta.json's task."""
+        """The windows of `root/windows/{split}/` (memory maps), checked against the task."""
         task = store.task_from_meta(store.load_meta(root))
         src = cls(store.load_split(root, split), task=task)
         src._dir = (str(root), split)

@@ -25,7 +25,7 @@ from cotdrive_jax import __version__, cli_logging
 from cotdrive_jax.data import duplicates, store
 from cotdrive_jax.data.audit import LeakageCheck
 from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, plan_splits
-from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task
+from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task, window_schema
 from cotdrive_jax.data.tracks import TrackError, TrackTable
 from cotdrive_jax.data.windows import label_counts, make_windows, split_windows, window_span_s
 from cotdrive_jax.io_utils import atomic_dir
@@ -38,7 +38,7 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             fractions=DEFAULT_FRACTIONS, reader_options: dict | None = None,
             task_overrides: dict | None = None, force: bool = False,
             split_by: str = "auto", keep_duplicates: bool = False,
-            chunk_rows: int = 250_000, shard_windows: int = 250_000) -> dict:
+            chunk_rows: int = 250_000, shard_windows: int | None = None) -> dict:
     """Run the whole preparation; returns the meta dict written to DIR/meta.json.
 
     Recordings that repeat another's trajectories are dropped (duplicates.py) unless
@@ -46,8 +46,9 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
     `split_by`), and the leakage check (the share of val/test future points that are
     train inputs, audit.py) is recorded in meta.json. Windows are cut a group of
     recordings at a time (about `chunk_rows` rows at the task rate per group) and
-    written in shards of about `shard_windows` windows, so memory stays bounded (a
-    window is ~4 KB: full highD is tens of GB of windows).
+    appended to each split's per-field files (store.py), so memory stays bounded (a
+    window is ~4 KB: full highD is tens of GB of windows). The TFDS copy is written in
+    ArrayRecord shards of `shard_windows` windows (default tfds_builders.SHARD_WINDOWS).
     """
     from cotdrive_jax.data.readers import read_source
 
@@ -99,7 +100,7 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
     plan = plan_splits(table, seed=seed, fractions=fractions, split_by=split_by,
                        span_s=window_span_s(spec))
     with atomic_dir(out) as tmp:
-        writer = _ShardWriter(tmp, shard_windows)
+        writer = _WindowWriter(tmp, spec)
         leakage = LeakageCheck(spec)
         for part in _recording_groups(table, spec, chunk_rows):
             windows = make_windows(part, spec, seed=seed, fractions=fractions, plan=plan)
@@ -129,7 +130,6 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
                               table.meta.get("lane_markings", {}).items()},
             "counts": writer.counts,
             "labels": writer.labels,
-            "shards": writer.shards,
             "agents_per_window": writer.agents / writer.total,
             "seconds": {"read": round(t_read, 3), "windows": round(t_windows, 3)},
             "version": __version__,
@@ -137,7 +137,8 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
         if build_tfds:
             from cotdrive_jax.data.tfds_builders import build_tfds as build
 
-            build(tmp, task=spec)
+            build(tmp, task=spec, **({"shard_windows": shard_windows} if shard_windows
+                                     else {}))
         store.save_meta(tmp, meta)  # last: a meta.json marks a complete directory
     return meta
 
@@ -169,23 +170,19 @@ def _recording_groups(table: TrackTable, spec, chunk_rows: int):
     yield table.take(slice(lo, len(rec)))
 
 
-class _ShardWriter:
-    """Buffers windows per split and writes shards of bounded size; tallies the meta."""
+class _WindowWriter:
+    """Appends each chunk's windows to its split's store files; tallies the meta."""
 
-    def __init__(self, root: Path, shard_windows: int):
-        self.root, self.shard_windows = root, shard_windows
-        self.buffers: dict[str, list] = {name: [] for name in SPLITS}
-        self.buffered = 0
-        self.shards = {name: 0 for name in SPLITS}
+    def __init__(self, root: Path, task):
+        self.writers = {name: store.SplitWriter(store.split_dir(root, name))
+                        for name in SPLITS}
+        self.schema = window_schema(task)
         self.counts = {name: 0 for name in SPLITS}
         self.labels = {name: {"lat": dict.fromkeys(LATERAL, 0),
                               "lon": dict.fromkeys(LONGITUDINAL, 0)} for name in SPLITS}
         self.total, self.agents = 0, 0.0
-        self._empty = None
 
     def add(self, windows: dict[str, np.ndarray]) -> None:
-        if self._empty is None:
-            self._empty = {k: v[:0] for k, v in windows.items()}
         self.total += len(windows["lat"])
         self.agents += float(windows["agent_valid"].sum())
         for name, part in split_windows(windows).items():
@@ -195,28 +192,11 @@ class _ShardWriter:
                 for label, v in c.items():
                     self.labels[name][kind][label] += v
             if n:
-                self.buffers[name].append(part)
-                self.buffered += n
-        if self.buffered >= self.shard_windows:
-            self._flush()
-
-    def _flush(self) -> None:
-        for name, parts in self.buffers.items():
-            if parts:
-                arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-                store.save_split(self.root, name, arrays, shard=self.shards[name])
-                self.shards[name] += 1
-        self.buffers = {name: [] for name in SPLITS}
-        self.buffered = 0
+                self.writers[name].append(part)
 
     def close(self) -> None:
-        self._flush()
-        for name in SPLITS:
-            if self.shards[name] == 0:  # an empty split: an empty file keeps the layout
-                store.save_split(self.root, name, self._empty or {})
-                self.shards[name] = 1
-            elif self.shards[name] == 1:
-                store.split_path(self.root, name, 0).rename(store.split_path(self.root, name))
+        for w in self.writers.values():
+            w.close(self.schema)  # an empty split still gets its (empty) files
 
 
 def main(argv=None) -> None:

@@ -3,7 +3,7 @@
     python -m cotdrive_jax.data.show --data DIR --window ID [--split test] --out PNG
     python -m cotdrive_jax.data.show --data DIR --agent A --frame F [--recording R] ...
 
-`--window ID` is the window's index within the split's arrays (`DIR/windows/{split}.npz`,
+`--window ID` is the window's index within the split's arrays (`DIR/windows/{split}/`,
 row ID of every field; the same index as record ID of the TFDS build), 0-based.
 `--agent/--frame` instead finds the window whose target is agent A at source frame F
 (and recording R where several recordings have one).
@@ -262,7 +262,7 @@ def save_window_png(window: dict[str, Any], meta: dict | None, path: str | os.Pa
 
 
 def load_window(data_dir: str | os.PathLike, split: str, index: int) -> dict[str, np.ndarray]:
-    """Window `index` (0-based row of DIR/windows/{split}.npz) as per-window arrays."""
+    """Window `index` (0-based row of DIR/windows/{split}/) as per-window arrays."""
     arrays = store.load_split(data_dir, split)
     n = len(next(iter(arrays.values()))) if arrays else 0
     if not 0 <= int(index) < n:

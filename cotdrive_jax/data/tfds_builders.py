@@ -1,37 +1,38 @@
-"""TFDS ArrayRecord build of prepared windows (works without TensorFlow).
+"""TFDS ArrayRecord copy of prepared windows, written shard by shard (no TensorFlow).
 
-`build_tfds(prepared_dir)` reads `DIR/windows/{train,val,test}.npz` (see `store.py`) and
-writes one TFDS dataset whose features are a `FeaturesDict` with one `Tensor` per field of
-`tasks.window_schema(task)`, in the ArrayRecord file format, so `as_data_source` gives
-random access for grain. Every tensor is stored as raw bytes (`Encoding.BYTES`): a
-tf.train.Example would otherwise store float64 (`t0`, `origin`) as float32 and bools as
-int64; raw bytes round-trip every dtype and value exactly.
+`build_tfds(prepared_dir)` streams `DIR/windows/{split}/` (see `store.py`) into ArrayRecord
+shards of `shard_windows` records and registers them with
+`tfds.folder_dataset.write_metadata`, so `tfds.builder_from_directory(...).as_data_source`
+gives random access for grain. No TFDS `download_and_prepare`: its shuffler spills past
+an in-memory buffer through `tf.io.gfile`, which needs TensorFlow; the records keep the
+windows' order (record i of a split is window i) and grain shuffles at read time.
 
-Layout: the finished builder directory (the one holding `dataset_info.json`,
-`features.json` and `cotdrive_windows-{split}.array_record-*`) is `out_dir`, by default
+Records are `tf.train.Example`s with one raw-bytes feature per field
+(`Tensor(encoding=BYTES)`: exact for every dtype, float64 and bool included). Every field
+has a fixed size, so every record has the same layout: a constant prefix before each
+field's bytes. `_RecordLayout` writes a chunk of windows as one (windows, record bytes)
+uint8 array by placing the prefixes and each field's bytes at fixed columns (no Python
+work per window), and `BatchReader` reads a batch back the same way, checking the
+prefixes, with a protobuf parse as the fallback for records of any other layout.
+
+Layout: the finished directory (`dataset_info.json`, `features.json`,
+`cotdrive_windows-{split}.array_record-NNNNN-of-MMMMM`) is `out_dir`, by default
 `DIR/tfds`. It is built in a temporary directory beside it and swapped into place only
-when all three splits are written, so a crash never leaves a half-built dataset.
-
-Shapes depend on the task (neighbours, history and future lengths), so the builder takes
-the task at construction; the BuilderConfig is named after the task and carries its
-full spec in `description`. The builder class lives here, in an importable module, so
-grain worker processes can unpickle anything that refers to it; reading back needs only
-`tfds.builder_from_directory`, not this class.
+when every split is written, so a crash never leaves a half-built dataset. Splits without
+windows are listed in the metadata (`empty_splits`) and read back as empty sources.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 import logging
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 import tensorflow_datasets as tfds
+from array_record.python.array_record_module import ArrayRecordWriter
 
 from cotdrive_jax.data import store
 from cotdrive_jax.data import tasks as tasks_lib
@@ -40,6 +41,7 @@ from cotdrive_jax.io_utils import atomic_dir
 DATASET_NAME = "cotdrive_windows"
 VERSION = "1.0.0"
 FILE_FORMAT = "array_record"
+SHARD_WINDOWS = 65_536  # records per ArrayRecord shard (~270 MB of highway windows)
 
 
 Specs = dict[str, tuple[tuple[int, ...], np.dtype]]
@@ -56,87 +58,171 @@ def window_features(specs: Specs | tasks_lib.TaskSpec) -> tfds.features.Features
     })
 
 
-class CotdriveWindows(tfds.core.GeneratorBasedBuilder, skip_registration=True):
-    """Prepared windows of one task, read from a prepared-windows directory.
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        out.append(b | 0x80 if n else b)
+        if not n:
+            return bytes(out)
 
-    The task comes from `task=`, else from `prepared_dir/meta.json`; with neither (a
-    directory still being prepared, before its meta.json is written) the field shapes
-    and dtypes are taken from the first split's arrays and the config is "windows".
+
+def _field(tag: int, payload_len: int) -> bytes:
+    """Protobuf key (length-delimited field `tag`) and length."""
+    return bytes([tag << 3 | 2]) + _varint(payload_len)
+
+
+class _RecordLayout:
+    """The fixed byte layout of one window's tf.train.Example (see the module docstring).
+
+    Example{features(1): Features{feature(1): map entry{key(1): name, value(2):
+    Feature{bytes_list(1): BytesList{value(1): raw}}}}}, one entry per field in sorted
+    name order.
     """
 
-    VERSION = tfds.core.Version(VERSION)
+    def __init__(self, specs: Specs):
+        self.fields = sorted(specs)
+        self.specs = {k: (tuple(specs[k][0]), np.dtype(specs[k][1])) for k in self.fields}
+        self.sizes = {k: int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+                      for k, (shape, dt) in self.specs.items()}
+        entries = []
+        for k in self.fields:
+            raw = self.sizes[k]
+            blist = _field(1, raw)  # BytesList.value
+            feature = _field(1, len(blist) + raw)  # Feature.bytes_list
+            key = _field(1, len(k.encode())) + k.encode()
+            value = _field(2, len(feature) + len(blist) + raw)
+            entry_len = len(key) + len(value) + len(feature) + len(blist) + raw
+            entries.append((_field(1, entry_len) + key + value + feature + blist, raw))
+        features_len = sum(len(p) + r for p, r in entries)
+        head = _field(1, features_len)  # Example.features
+        self.prefixes: list[bytes] = []
+        self.offsets: dict[str, int] = {}
+        pos = len(head)
+        self.head = head
+        for k, (prefix, raw) in zip(self.fields, entries, strict=True):
+            self.prefixes.append(prefix)
+            pos += len(prefix)
+            self.offsets[k] = pos
+            pos += raw
+        self.length = pos
+        template = np.zeros(self.length, np.uint8)
+        template[:len(head)] = np.frombuffer(head, np.uint8)
+        for k, prefix in zip(self.fields, self.prefixes, strict=True):
+            start = self.offsets[k] - len(prefix)
+            template[start:self.offsets[k]] = np.frombuffer(prefix, np.uint8)
+        self.template = template
+        self._fixed = template.copy()
+        self._mask = np.ones(self.length, bool)
+        for k in self.fields:
+            self._mask[self.offsets[k]:self.offsets[k] + self.sizes[k]] = False
 
-    # tfds locates a builder's source file (for download checksums) through
-    # `importlib_resources`, which is not installed here and not needed: nothing is
-    # downloaded. No code path, no checksums file.
-    @tfds.core.utils.classproperty
-    @classmethod
-    def code_path(cls):
-        return None
+    def encode(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        """(windows, length) uint8: one serialized Example per row."""
+        n = len(arrays[self.fields[0]])
+        out = np.broadcast_to(self.template, (n, self.length)).copy()
+        for k in self.fields:
+            shape, dt = self.specs[k]
+            a = np.ascontiguousarray(arrays[k], dtype=dt)
+            if a.shape != (n, *shape):
+                raise ValueError(f"field {k!r}: got {a.shape}, expected {(n, *shape)}")
+            out[:, self.offsets[k]:self.offsets[k] + self.sizes[k]] = \
+                a.reshape(n, -1).view(np.uint8)
+        return out
 
-    def __init__(self, *, prepared_dir: str | os.PathLike,
-                 task: tasks_lib.TaskSpec | None = None,
-                 splits: tuple[str, ...] = tasks_lib.SPLITS, **kwargs):
-        self._prepared_dir = Path(prepared_dir)
-        has_meta = (self._prepared_dir / "meta.json").exists()
-        self._meta = store.load_meta(self._prepared_dir) if has_meta else {}
-        if task is None and "task" in self._meta:
-            task = store.task_from_meta(self._meta)
-        self._task = task
-        self._splits = tuple(splits)
-        if not self._splits:
-            raise ValueError("no splits to build")
-        # tfds cannot write a split without examples: such splits are left out of the
-        # build, listed in its metadata, and read back as empty sources.
-        counts = {split: store.split_len(self._prepared_dir, split) for split in self._splits}
-        self._empty = tuple(split for split, n in counts.items() if n == 0)
-        self._splits = tuple(split for split, n in counts.items() if n > 0)
-        if not self._splits:
-            raise ValueError(f"{self._prepared_dir}: no windows in any of the splits "
-                             f"{list(counts)}")
-        if task is not None:
-            self._specs: Specs = tasks_lib.window_schema(task)
-            name, description = task.name, json.dumps(dataclasses.asdict(task), sort_keys=True)
-        else:
-            first = store.load_split(self._prepared_dir, self._splits[0])
-            self._specs = {k: (v.shape[1:], v.dtype) for k, v in first.items()}
-            name, description = "windows", "fields inferred from the arrays (no task given)"
-        config = tfds.core.BuilderConfig(name=name, description=description)
-        kwargs.setdefault("file_format", FILE_FORMAT)
-        super().__init__(config=config, **kwargs)
+    def decode(self, records: list[bytes]) -> dict[str, np.ndarray] | None:
+        """The batch as arrays, or None where a record is not of this layout."""
+        n = len(records)
+        if any(len(r) != self.length for r in records):
+            return None
+        buf = np.frombuffer(b"".join(records), np.uint8).reshape(n, self.length)
+        if n and not (buf[:, self._mask] == self._fixed[self._mask]).all():
+            return None
+        return {k: np.ascontiguousarray(buf[:, self.offsets[k]:self.offsets[k] + self.sizes[k]])
+                .view(self.specs[k][1]).reshape(n, *self.specs[k][0]) for k in self.fields}
 
-    @property
-    def name(self) -> str:  # stable file names, whatever the class is called
-        return DATASET_NAME
 
-    def _info(self) -> tfds.core.DatasetInfo:
-        task = dataclasses.asdict(self._task) if self._task is not None else None
-        return self.dataset_info_from_configs(
-            features=window_features(self._specs),
-            # Keep the npz order: record i of a split is window i (ids in show.py etc.).
-            disable_shuffling=True,
-            description=(f"CoT-Drive prepared windows ({self._meta.get('source', '?')}), "
-                         f"config {self.builder_config.name}"),
-            metadata=tfds.core.MetadataDict(
-                task=task,
-                source=self._meta.get("source"),
-                empty_splits=list(self._empty),
-            ),
-        )
+def build_tfds(prepared_dir: str | os.PathLike, *, out_dir: str | os.PathLike | None = None,
+               task: tasks_lib.TaskSpec | None = None,
+               splits: tuple[str, ...] = tasks_lib.SPLITS,
+               shard_windows: int = SHARD_WINDOWS, chunk: int = 8192) -> Path:
+    """Write the windows of `prepared_dir` as a TFDS ArrayRecord dataset; return its dir.
 
-    def _split_generators(self, dl_manager):
-        del dl_manager
-        return {split: self._generate_examples(split) for split in self._splits}
+    The returned directory is what `load_tfds_source` / `tfds.builder_from_directory`
+    take. An existing build at `out_dir` is replaced only once the new one is complete.
+    Memory: one chunk of `chunk` windows at a time.
+    """
+    prepared_dir = Path(prepared_dir)
+    out_dir = Path(out_dir) if out_dir is not None else prepared_dir / "tfds"
+    meta = store.load_meta(prepared_dir) if (prepared_dir / "meta.json").exists() else {}
+    if task is None and "task" in meta:
+        task = store.task_from_meta(meta)
+    counts = {split: store.split_len(prepared_dir, split) for split in splits}
+    if not any(counts.values()):
+        raise ValueError(f"{prepared_dir}: no windows in any of the splits {list(counts)}")
+    if task is not None:
+        specs: Specs = tasks_lib.window_schema(task)
+        name = task.name
+    else:
+        first = store.load_split(prepared_dir, next(s for s, n in counts.items() if n))
+        specs = {k: (v.shape[1:], v.dtype) for k, v in first.items()}
+        name = "windows"
+    layout = _RecordLayout(specs)
+    absl_logger = logging.getLogger("absl")  # tfds logs INFO lines while registering
+    level = absl_logger.level
+    absl_logger.setLevel(logging.ERROR)
+    try:
+        with atomic_dir(out_dir) as tmp:
+            infos = []
+            for split, n in counts.items():
+                if n:
+                    infos.append(_write_split(prepared_dir, split, n, tmp, layout, specs,
+                                              shard_windows, chunk))
+            description = (json.dumps(dataclasses.asdict(task), sort_keys=True)
+                           if task is not None else "fields inferred from the arrays")
+            tfds.folder_dataset.write_metadata(
+                data_dir=tmp, features=window_features(specs), split_infos=infos,
+                version=VERSION, filename_template=_template(tmp), check_data=False,
+                description=f"CoT-Drive prepared windows ({meta.get('source', '?')}), "
+                            f"config {name}: {description}",
+                disable_shuffling=True,
+                metadata=tfds.core.MetadataDict(
+                    task=dataclasses.asdict(task) if task is not None else None,
+                    source=meta.get("source"),
+                    empty_splits=[s for s, n in counts.items() if n == 0]))
+    finally:
+        absl_logger.setLevel(level)
+    return out_dir
 
-    def _generate_examples(self, split: str):
-        # Shard by shard, so a split larger than memory still builds.
-        names = list(self._specs)
-        i = 0
-        for arrays in store.iter_split(self._prepared_dir, split):
-            _check_arrays(arrays, self._specs, split)
-            for j in range(len(arrays[names[0]])):
-                yield i, {k: arrays[k][j] for k in names}
-                i += 1
+
+def _template(data_dir: Path) -> tfds.core.ShardedFileTemplate:
+    return tfds.core.ShardedFileTemplate(
+        data_dir=data_dir, template="{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}",
+        dataset_name=DATASET_NAME, filetype_suffix=FILE_FORMAT)
+
+
+def _write_split(prepared_dir: Path, split: str, n: int, out: Path, layout: _RecordLayout,
+                 specs: Specs, shard_windows: int, chunk: int) -> tfds.core.SplitInfo:
+    num_shards = -(-n // shard_windows)
+    template = _template(out).replace(split=split)
+    lengths: list[int] = []
+    arrays = store.load_split(prepared_dir, split)
+    _check_arrays(arrays, specs, split)
+    for shard in range(num_shards):
+        lo, hi = shard * shard_windows, min(n, (shard + 1) * shard_windows)
+        path = template.sharded_filepath(shard_index=shard, num_shards=num_shards)
+        writer = ArrayRecordWriter(os.fspath(path), "group_size:1")
+        try:
+            for s in range(lo, hi, chunk):
+                part = {k: np.asarray(v[s:min(hi, s + chunk)]) for k, v in arrays.items()}
+                for row in layout.encode(part):
+                    writer.write(row.tobytes())
+        finally:
+            writer.close()
+        lengths.append(hi - lo)
+    return tfds.core.SplitInfo(name=split, shard_lengths=lengths,
+                               num_bytes=n * layout.length, filename_template=template)
 
 
 def _check_arrays(arrays: dict[str, np.ndarray], specs: Specs, split: str) -> None:
@@ -149,48 +235,6 @@ def _check_arrays(arrays: dict[str, np.ndarray], specs: Specs, split: str) -> No
         if a.shape != (n, *shape) or a.dtype != dtype:
             raise ValueError(f"split {split!r} field {k!r}: got {a.shape} {a.dtype}, "
                              f"expected {(n, *shape)} {dtype}")
-
-
-def build_tfds(prepared_dir: str | os.PathLike, *, out_dir: str | os.PathLike | None = None,
-               task: tasks_lib.TaskSpec | None = None,
-               splits: tuple[str, ...] = tasks_lib.SPLITS) -> Path:
-    """Write the windows of `prepared_dir` as a TFDS ArrayRecord dataset; return its dir.
-
-    The returned directory is what `load_tfds_source` / `tfds.builder_from_directory`
-    take. An existing build at `out_dir` is replaced only once the new one is complete.
-    """
-    prepared_dir = Path(prepared_dir)
-    out_dir = Path(out_dir) if out_dir is not None else prepared_dir / "tfds"
-    # tfds's per-split progress bars and absl lines (INFO, and a WARNING that our per-task
-    # BuilderConfig is "custom") would drown the caller's output.
-    tfds.disable_progress_bar()
-    absl_logger = logging.getLogger("absl")
-    level = absl_logger.level
-    absl_logger.setLevel(logging.ERROR)
-    try:
-        return _build(prepared_dir, out_dir, task, splits)
-    finally:
-        absl_logger.setLevel(level)
-
-
-def _build(prepared_dir: Path, out_dir: Path, task, splits) -> Path:
-    with atomic_dir(out_dir) as tmp:
-        work = tmp / "_build"
-        builder = CotdriveWindows(prepared_dir=prepared_dir, task=task, splits=splits,
-                                  data_dir=work)
-        # tfds prints "Downloading and preparing ... to <temp dir>": nothing is
-        # downloaded and the temp dir is renamed, so keep that out of the user's output.
-        with contextlib.redirect_stdout(io.StringIO()):
-            builder.download_and_prepare(
-                download_config=tfds.download.DownloadConfig(
-                    download_mode=tfds.download.GenerateMode.REUSE_CACHE_IF_EXISTS,
-                ),
-            )
-        built = Path(builder.data_dir)  # work/<name>/<config>/<version>
-        for p in built.iterdir():
-            os.replace(p, tmp / p.name)
-        shutil.rmtree(work)
-    return out_dir
 
 
 def load_tfds_source(tfds_dir: str | os.PathLike, split: str):
@@ -219,8 +263,10 @@ class BatchReader:
     `source[i]` but without tfds's per-feature Python decoding (~15x faster): the
     serialized records come from the source's ArrayRecord reader in one call, each
     tf.train.Example is parsed once (C protobuf), and every field's bytes are joined and
-    viewed as one array. Only for sources whose features are all fixed-shape
-    `Tensor(encoding=BYTES)` (what `build_tfds` writes); `BatchReader.supports(source)`.
+    viewed as one array; records in `build_tfds`'s fixed layout skip the parse and are
+    sliced at fixed offsets (`_RecordLayout`). Only for sources whose features are all
+    fixed-shape `Tensor(encoding=BYTES)` (what `build_tfds` writes);
+    `BatchReader.supports(source)`.
     """
 
     def __init__(self, source):
@@ -229,6 +275,7 @@ class BatchReader:
         self.source = source
         self.specs = {name: (tuple(f.shape), np.dtype(f.np_dtype))
                       for name, f in source.dataset_info.features.items()}
+        self._layout = _RecordLayout(self.specs)
 
     @staticmethod
     def supports(source) -> bool:
@@ -255,6 +302,9 @@ class BatchReader:
         records = self._read_raw(keys)
         if len(records) != len(keys):
             raise IndexError(f"asked for {len(keys)} records, got {len(records)}")
+        fast = self._layout.decode(records)  # build_tfds's fixed layout: no parsing
+        if fast is not None:
+            return fast
         chunks: dict[str, list[bytes]] = {name: [] for name in self.specs}
         ex = tf_example_pb2.Example()
         for rec in records:

@@ -271,9 +271,10 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
     return written
 
 
-def load_features(dataset_dir: str | Path, split: str, *, slug: str | None = None) -> np.ndarray:
+def load_features(dataset_dir: str | Path, split: str, *, slug: str | None = None,
+                  mmap: bool = False) -> np.ndarray:
     """float32 (N, hidden) features of a split; `slug` picks the encoder folder (needed only
-    when features/ holds more than one)."""
+    when features/ holds more than one); `mmap`: a read-only memory map, not a copy."""
     base = Path(dataset_dir) / "features"
     if slug is None:
         found = sorted(p.name for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
@@ -287,7 +288,7 @@ def load_features(dataset_dir: str | Path, split: str, *, slug: str | None = Non
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no features for split {split!r}; run python -m "
                                 f"cotdrive_jax.text.features --dataset {dataset_dir}")
-    return np.load(path)
+    return np.load(path, mmap_mode="r" if mmap else None)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
