@@ -130,7 +130,7 @@ def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split:
     if text_dir is None:
         if text_dim is None:
             raise ValueError("text_dim is needed when there is no text folder")
-        out["text_feat"] = np.zeros((n, text_dim), np.float32)
+        out["text_feat"] = FeatureColumn(np.zeros((0, text_dim), np.float32), n)  # zeros
         out["text_valid"] = np.zeros(n, bool)
     else:
         out["text_feat"], out["text_valid"] = text_features(text_dir, split, n, slug=slug)
