@@ -14,7 +14,7 @@ from cotdrive_jax import config_common as common
 PREPARE = "\n".join([
     "python -m cotdrive_jax.main --workdir runs/sumo_highway",
     "(or step by step:",
-    "python -m cotdrive_jax.data.simulate highway --minutes 10 --seed 0 --out"
+    "python -m cotdrive_jax.data.simulate highway --minutes 5 --seed 0 --out"
     " runs/sumo_highway/scenes",
     "python -m cotdrive_jax.data.prepare --source highd --path"
     " runs/sumo_highway/scenes --task highway --out runs/sumo_highway/windows",

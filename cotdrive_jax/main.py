@@ -57,8 +57,8 @@ def simulate_stage(workdir: Path, *, minutes: float, seed: int, lanes: int) -> P
     done = out / "simulation.json"
     if done.exists():
         params = json.loads(done.read_text()).get("params", {})
-        if (params.get("minutes"), params.get("seed"), params.get("lanes")) == (
-                minutes, seed, lanes):
+        if (params.get("minutes"), params.get("seed"), params.get("lanes"),
+                params.get("both_directions", False)) == (minutes, seed, lanes, True):
             log.info("scenes: %s is complete, skipping the simulation", out)
             return out
     table = simulate.run_highway(out, minutes, seed, lanes)
@@ -286,7 +286,9 @@ def text_sources_stage(train_dir: Path, *, teacher: Path, student: Path) -> dict
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/sumo_highway")
-    p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes recorded")
+    p.add_argument("--minutes", type=float, default=5.0,
+                   help="simulated minutes recorded (both carriageways: ~6,000 windows "
+                        "a minute)")
     p.add_argument("--lanes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--text-limit", type=int, default=TEXT_LIMIT,

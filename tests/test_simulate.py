@@ -62,6 +62,8 @@ def highway_runs(tmp_path_factory):
     tables = {}
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
         tables[name] = S.run_highway(root / name, 1.0, seed, progress=False)
+    # The old single-carriageway scene (--one-direction).
+    tables["one"] = S.run_highway(root / "one", 1.0, 3, both_directions=False, progress=False)
     return root, tables
 
 
@@ -84,17 +86,22 @@ def test_highway_same_seed_same_bytes(highway_runs):
                       "simulation.json"}
     assert a == b
     assert a["01_tracks.csv"] != c["01_tracks.csv"]
+    assert _files(root / "one")["01_tracks.csv"] != a["01_tracks.csv"]
 
 
-@needs_sumo
-@pytest.mark.slow
-def test_highway_files_are_highd(highway_runs):
-    root, tables = highway_runs
-    d = root / "a"
+def _highd_files(d: Path):
     tracks = pd.read_csv(d / "01_tracks.csv")
     meta = pd.read_csv(d / "01_tracksMeta.csv")
     rec = pd.read_csv(d / "01_recordingMeta.csv")
-    assert list(tracks.columns) == HIGHD_TRACKS
+    upper = [float(v) for v in rec["upperLaneMarkings"][0].split(";")]
+    lower = [float(v) for v in rec["lowerLaneMarkings"][0].split(";")]
+    tracks = tracks.merge(meta[["id", "drivingDirection"]], on="id", how="left")
+    return tracks, meta, rec, upper, lower
+
+
+def _check_highd_common(d: Path, tracks, meta, rec):
+    """What every simulated highD recording has, whatever its carriageways."""
+    assert list(tracks.columns[:-1]) == HIGHD_TRACKS
     assert list(meta.columns) == HIGHD_TRACKS_META
     assert list(rec.columns) == HIGHD_RECORDING_META
     assert len(rec) == 1 and rec["frameRate"][0] == 10 and rec["duration"][0] == 60.0
@@ -104,20 +111,10 @@ def test_highway_files_are_highd(highway_runs):
     assert (np.diff(tracks["id"]) >= 0).all()
     for _, g in tracks.groupby("id"):
         assert (np.diff(g["frame"]) == 1).all()
-    # Direction 2 (lower carriageway, +x), positive image coordinates below the upper lines.
-    assert set(meta["drivingDirection"]) == {2}
-    assert (tracks["xVelocity"] > 0).all()
-    upper = [float(v) for v in rec["upperLaneMarkings"][0].split(";")]
-    lower = [float(v) for v in rec["lowerLaneMarkings"][0].split(";")]
-    assert len(upper) == 4 and len(lower) == 5  # 3 main lanes; + acceleration lane
-    assert max(upper) < min(lower)
-    yc = tracks["y"] + tracks["height"] / 2
-    assert (yc > lower[0]).all() and (yc < lower[-1]).all()
-    # laneIds: 6, 7, 8 main lanes (top = leftmost), 9 the acceleration lane.
-    assert set(tracks["laneId"]) <= {6, 7, 8, 9} and 9 in set(tracks["laneId"])
     # Rich enough: lane changes, braking, acceleration, cars and trucks.
     assert meta["numLaneChanges"].sum() >= 1
-    assert tracks["xAcceleration"].min() < -1.0 and tracks["xAcceleration"].max() > 0.5
+    ax = tracks["xAcceleration"] * np.where(tracks["drivingDirection"] == 1, -1, 1)
+    assert ax.min() < -1.0 and ax.max() > 0.5
     assert set(meta["class"]) == {"Car", "Truck"}
     assert rec["numTrucks"][0] >= 1 and rec["numCars"][0] >= 1
     # meta agrees with tracks
@@ -127,13 +124,16 @@ def test_highway_files_are_highd(highway_runs):
     assert (g["frame"].size() == m["numFrames"]).all()
     lc = g["laneId"].apply(lambda s: int((np.diff(s.to_numpy()) != 0).sum()))
     assert (lc == m["numLaneChanges"]).all()
-    # neighbours: preceding/following are mutual and in the same lane
+    # neighbours: preceding/following are mutual, in the same lane and carriageway, and
+    # ahead in the direction of travel (direction 1 travels -x).
     p = tracks[tracks["precedingId"] > 0]
     q = p.merge(tracks, left_on=["frame", "precedingId"], right_on=["frame", "id"],
                 suffixes=("", "_p"))
     assert len(q) == len(p)
     assert (q["followingId_p"] == q["id"]).all() and (q["laneId_p"] == q["laneId"]).all()
-    gap = q["x_p"] - (q["x"] + q["width"])
+    assert (q["drivingDirection_p"] == q["drivingDirection"]).all()
+    d1 = q["drivingDirection"] == 1
+    gap = np.where(d1, q["x"] - (q["x_p"] + q["width_p"]), q["x_p"] - (q["x"] + q["width"]))
     assert np.allclose(np.maximum(gap, 0.01), q["dhw"], atol=0.02)
     # simulation.json
     info = json.loads((d / "simulation.json").read_text())
@@ -141,19 +141,95 @@ def test_highway_files_are_highd(highway_runs):
     assert info["warmup_s"] == 120.0 and info["recorded_s"] == 60.0
     assert info["counts"]["vehicles"] == len(meta)
     assert info["counts"]["lane_changes"] == int(meta["numLaneChanges"].sum())
-    # The returned table follows tracks.py: SUMO lane index, lane_sign -1, 10 Hz.
+    return info
+
+
+@needs_sumo
+@pytest.mark.slow
+def test_highway_files_are_highd(highway_runs):
+    root, tables = highway_runs
+    tracks, meta, rec, upper, lower = _highd_files(root / "a")
+    info = _check_highd_common(root / "a", tracks, meta, rec)
+    assert info["params"]["both_directions"] is True
+    # Both carriageways, as highD: direction 1 (upper) travels -x, direction 2 +x.
+    assert set(meta["drivingDirection"]) == {1, 2}
+    d1 = tracks["drivingDirection"] == 1
+    assert (tracks["xVelocity"][d1] <= 0).all() and (tracks["xVelocity"][~d1] >= 0).all()
+    assert (tracks["xVelocity"][d1] < 0).mean() > 0.99
+    assert (tracks["xVelocity"][~d1] > 0).mean() > 0.99
+    assert len(upper) == len(lower) == 5  # 3 main lanes + an acceleration lane each
+    assert upper[0] == 8.5 and max(upper) < min(lower)
+    yc = tracks["y"] + tracks["height"] / 2
+    assert ((yc[d1] > upper[0]) & (yc[d1] < upper[-1])).all()
+    assert ((yc[~d1] > lower[0]) & (yc[~d1] < lower[-1])).all()
+    # laneIds from the top: 2 (direction 1's acceleration lane, its rightmost) .. 5 | the
+    # median 6 | 7 .. 10 (direction 2's acceleration lane).
+    assert set(tracks["laneId"][d1]) <= {2, 3, 4, 5} and 2 in set(tracks["laneId"][d1])
+    assert set(tracks["laneId"][~d1]) <= {7, 8, 9, 10} and 10 in set(tracks["laneId"][~d1])
+    # The returned table: highD's normalised frame, lane_sign per direction, 10 Hz.
     t = tables["a"]
+    assert t.frame_rate == 10.0
+    td1 = t["direction"] == 1
+    assert set(np.unique(t["direction"])) == {1, 2}
+    assert set(np.unique(t["lane_sign"][td1])) == {-1}
+    assert set(np.unique(t["lane_sign"][~td1])) == {1}
+    assert t.meta["lane_markings"][1] == {"upper": upper, "lower": sorted(-v for v in lower)}
+    assert t.meta["carriageways"][1]["acceleration_lane"] == 2
+    assert t.meta["carriageways"][2]["lane_ids"] == [10, 9, 8, 7]
+
+
+@needs_sumo
+@pytest.mark.slow
+def test_highway_one_direction_is_the_old_scene(highway_runs):
+    root, tables = highway_runs
+    d = root / "one"
+    tracks, meta, rec, upper, lower = _highd_files(d)
+    info = _check_highd_common(d, tracks, meta, rec)
+    assert info["params"]["both_directions"] is False
+    # Direction 2 (lower carriageway, +x), positive image coordinates below the upper lines.
+    assert set(meta["drivingDirection"]) == {2}
+    assert (tracks["xVelocity"] > 0).all()
+    assert len(upper) == 4 and len(lower) == 5  # 3 main lanes; + acceleration lane
+    assert max(upper) < min(lower)
+    yc = tracks["y"] + tracks["height"] / 2
+    assert (yc > lower[0]).all() and (yc < lower[-1]).all()
+    # laneIds: 6, 7, 8 main lanes (top = leftmost), 9 the acceleration lane.
+    assert set(tracks["laneId"]) <= {6, 7, 8, 9} and 9 in set(tracks["laneId"])
+    # The returned table follows tracks.py: SUMO lane index, lane_sign -1, 10 Hz.
+    t = tables["one"]
     assert t.frame_rate == 10.0 and set(np.unique(t["lane_sign"])) == {-1}
-    assert set(np.unique(t["lane"])) <= {0, 1, 2, 3}
+    assert set(np.unique(t["lane"])) <= {0, 1, 2, 3} and set(np.unique(t["direction"])) == {2}
     assert t.meta["lane_markings"][1] == [0.0, -3.5, -7.0, -10.5, -14.0]
+
+
+def _moves(t):
+    """Per consecutive row pair of a track: +1 moved right, -1 left, 0 same lane."""
+    same = t["agent"][1:] == t["agent"][:-1]
+    return np.sign(np.diff(t["lane"].astype(int)) * t["lane_sign"][1:])[same]
 
 
 @needs_sumo
 @pytest.mark.slow
 def test_highway_read_back_with_highd_reader(highway_runs):
     root, tables = highway_runs
+    # Both carriageways: the reader gives the returned table back (two decimals).
     sim = tables["a"]
     got = read_highd(root / "a" / "01_tracks.csv")
+    assert len(got) == len(sim)
+    assert (got["agent"] == sim["agent"]).all() and (got["frame"] == sim["frame"]).all()
+    for c in ("x", "y"):
+        assert np.abs(got[c] - sim[c]).max() < 0.011, c
+    for c in ("lane", "lane_sign", "direction", "agent_type"):
+        assert (got[c] == sim[c]).all(), c
+    assert np.abs(got["speed"] - sim["speed"]).max() < 0.02
+    dh = (got["heading"] - sim["heading"] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(dh).max() < 0.01
+    assert np.allclose(got["length"], sim["length"], atol=0.006)
+    assert got.meta["lane_markings"] == sim.meta["lane_markings"]
+    assert (_moves(got) == _moves(sim)).all()
+    # One carriageway (the old scene): the world y is offset by the image's y0.
+    sim = tables["one"]
+    got = read_highd(root / "one" / "01_tracks.csv")
     assert len(got) == len(sim)
     assert (got["agent"] == sim["agent"]).all() and (got["frame"] == sim["frame"]).all()
     _, lower, y0 = W.highd_markings(sim.meta["lane_markings"][1], sim.meta["num_main_lanes"])
@@ -166,17 +242,14 @@ def test_highway_read_back_with_highd_reader(highway_runs):
     assert (got["agent_type"] == sim["agent_type"]).all()
     assert np.allclose(got["length"], sim["length"], atol=0.006)
     # "moved right" agrees: (lane_later - lane_now) * lane_sign has the same sign.
-    def moves(t):
-        same = t["agent"][1:] == t["agent"][:-1]
-        return np.sign(np.diff(t["lane"].astype(int)) * t["lane_sign"][1:])[same]
-    assert (moves(got) == moves(sim)).all()
+    assert (_moves(got) == _moves(sim)).all()
 
 
 @needs_sumo
 @pytest.mark.slow
 def test_highway_without_ramp_four_lanes(tmp_path):
     t = S.run_highway(tmp_path / "h", 0.3, 1, lanes=4, on_ramp=False, warmup_s=60.0,
-                      progress=False)
+                      both_directions=False, progress=False)
     rec = pd.read_csv(tmp_path / "h" / "01_recordingMeta.csv")
     upper = rec["upperLaneMarkings"][0].split(";")
     lower = rec["lowerLaneMarkings"][0].split(";")

@@ -2,6 +2,8 @@
 
     python -m cotdrive_jax.data.simulate highway --minutes 10 --seed 0 --out DIR \
         [--lanes 3] [--no-ramp] [--flow-per-lane 900] [--ramp-flow 300] [--truck-share 0.15]
+        [--one-direction | --opposite-lanes N --opposite-no-ramp --opposite-flow-per-lane F
+         --opposite-ramp-flow F --opposite-truck-share S]
     python -m cotdrive_jax.data.simulate urban --minutes 10 --seed 0 --out DIR
 
 highway -> DIR/NN_tracks.csv, NN_tracksMeta.csv, NN_recordingMeta.csv (highD v1.0 columns,
@@ -12,16 +14,25 @@ NN is the recording id (`--recording`, default 1), two digits.
 
 The simulation runs in-process through libsumo (one simulation per process at a time;
 `libsumo.close()` always runs). Per step, positions, speeds, accelerations and angles
-come from vehicle (and person) subscriptions, fetched in one call.
+come from subscriptions, fetched in one call: urban subscribes every vehicle and person,
+highway one context subscription of a point of interest at the measurement section
+(the vehicles in view only; the rest of the road costs nothing to fetch).
 
-highway: 0.1 s steps, recorded at 10 Hz after `warmup_s` of warm-up, only vehicles whose
-whole bounding box lies in the measurement section (420 m from the merge point, so the
-acceleration lane and merges are in view); only the recorded span counts toward
-`minutes`. Lane changes are continuous (SUMO --lanechange.duration, 4 s by default).
-Besides the slow trucks and the merging ramp traffic, scheduled "slowdown" disturbances
-(numpy-seeded, one every ~30 s: a vehicle inside or just downstream of the section
-brakes to 25-65 % of its speed at 1.5-3.5 m/s^2, holds it 3-12 s, then resumes) make
-braking waves and re-acceleration appear.
+highway: both carriageways, as a highD recording (`sumo_scenarios.HighwayLayout`):
+drivingDirection 2, the lower one in highD's image (SUMO eastbound), and
+drivingDirection 1, the upper one (westbound), each with its own lanes, on-ramp and
+demand (`--opposite-*`; default: as the first, so the scene is symmetric), both seen in
+the same measurement section. `--one-direction` simulates direction 2 alone: the old
+single-carriageway scene, the same files byte for byte. 0.1 s steps, recorded at 10 Hz
+after `warmup_s` of warm-up, only vehicles whose whole bounding box lies in the
+measurement section (420 m from direction 2's merge point, so the acceleration lanes and
+merges of both carriageways are in view; direction 1 merges at the section's other end);
+only the recorded span counts toward `minutes`. Lane changes are continuous (SUMO
+--lanechange.duration, 4 s by default). Besides the slow trucks and the merging ramp
+traffic, scheduled "slowdown" disturbances on each carriageway (numpy-seeded, one every
+~30 s: a vehicle inside or just downstream of the section brakes to 25-65 % of its speed
+at 1.5-3.5 m/s^2, holds it 3-12 s, then resumes) make braking waves and re-acceleration
+appear.
 
 urban: 0.1 s steps, recorded every 5th step (2 Hz) after `warmup_s` (60 s) of warm-up;
 every vehicle, cyclist and pedestrian in the network is recorded (the whole 300 m x 300 m
@@ -35,16 +46,33 @@ seconds before the first frame, not recorded), `recorded_s` (frames / rate) and
 one frame interval short of the sum); the CLI summary says the same.
 
 The returned TrackTable (tracks.py conventions):
-  highway: x = centre along the road, metres from the section start; y = centre, metres,
-    +y left, y = 0 the road's left edge (lanes at negative y); `lane` = SUMO lane index
-    of the section's main edge, found from the lateral position (0 = the acceleration lane
-    when there is a ramp, else the rightmost lane; larger = further left), lane_sign -1;
-    meta["lane_markings"] = {recording: [y of each lane line, left to right]}.
+  highway, both carriageways (the default): exactly what `read_highd` gives back from the
+    written files (to their two decimals): highD's normalised frame, both directions
+    travelling +x with +y the driver's left. Image x = SUMO x - section start, image y
+    (down) = y_top - SUMO y with the topmost lane line at image y 8.5 m
+    (`highd_image`); direction 2: x = image x, y = -image y; direction 1: x = -image x
+    (-section length .. 0), y = image y; heading likewise turned. `direction` = 1 / 2
+    (neighbours never cross it). `lane` = the highD laneId (`carriageway_lane_ids`;
+    strips counted from the image top: with 3 lanes + ramp each, direction 1 has 2
+    (its acceleration lane) .. 5, direction 2 has 7 .. 10 (10 its acceleration lane)),
+    lane_sign -1 on direction 1 (ids grow to the driver's left), +1 on direction 2.
+    meta["lane_markings"] = {recording: {"upper": [...], "lower": [...]}} as the reader
+    has them (each carriageway's lines in its own tracks' frame, ascending y);
+    meta["carriageways"] = {direction: {"main_lanes", "lane_ids" (SUMO index order,
+    rightmost first), "acceleration_lane" (laneId or None)}}.
+  highway, `both_directions=False`: x = centre along the road, metres from the section
+    start; y = centre, metres, +y left, y = 0 the road's left edge (lanes at negative y);
+    `lane` = SUMO lane index of the section's main edge, found from the lateral position
+    (0 = the acceleration lane when there is a ramp, else the rightmost lane; larger =
+    further left), lane_sign -1, direction 2; meta["lane_markings"] = {recording: [y of
+    each lane line, left to right]}, meta["num_main_lanes"], meta["acceleration_lane"].
   urban: SUMO map frame (x east, y north, metres), lane -1 / lane_sign 0.
-Positions are bounding-box centres (SUMO reports the front bumper; we move back by half
-the length along the heading). Heading = radians(90 - SUMO angle) (SUMO: degrees clockwise
-from north). Deterministic for a seed: the seed feeds numpy (demand, vehicle types,
-disturbances) and SUMO's --seed.
+Counts in meta["counts"] (per direction too: vehicles_direction_1, ...). Positions are
+bounding-box centres (SUMO reports the front bumper; we move back by half the length
+along the heading). Heading = radians(90 - SUMO angle) (SUMO: degrees clockwise from
+north). Deterministic for a seed: the seed feeds numpy (demand, vehicle types,
+disturbances; direction 2 draws the same numbers as the single carriageway did,
+direction 1 its own) and SUMO's --seed.
 """
 
 from __future__ import annotations
@@ -81,15 +109,20 @@ class Slowdown:
 
     step: int
     lane: int  # main lane counted from the right, 0 = rightmost main lane
-    x: float  # SUMO x (front bumper) of the vehicle to pick, nearest wins
+    x: float  # local x (front bumper; `HighwayLayout.to_local`) to pick at, nearest wins
     factor: float  # target speed / current speed
     decel: float  # m/s^2
     hold_s: float
+    direction: int = 2  # the carriageway (highD drivingDirection)
 
 
 def plan_slowdowns(rng: np.random.Generator, layout: sc.HighwayLayout, warmup_s: float,
-                   total_s: float, mean_gap_s: float = 25.0) -> list[Slowdown]:
-    """Disturbance schedule over the recorded span: Poisson, the first within 20 s."""
+                   total_s: float, mean_gap_s: float = 25.0, *,
+                   direction: int = 2) -> list[Slowdown]:
+    """Disturbance schedule over the recorded span: Poisson, the first within 20 s.
+
+    `layout` is the carriageway's own (`HighwayLayout.carriageway(direction)`).
+    """
     out = []
     t = warmup_s + rng.uniform(2.0, 20.0)
     while t < total_s - 5.0:
@@ -100,6 +133,7 @@ def plan_slowdowns(rng: np.random.Generator, layout: sc.HighwayLayout, warmup_s:
             factor=float(rng.uniform(0.25, 0.65)),
             decel=float(rng.uniform(1.5, 3.5)),
             hold_s=float(rng.uniform(3.0, 12.0)),
+            direction=direction,
         ))
         t += rng.exponential(mean_gap_s) + 5.0
     return out
@@ -165,16 +199,29 @@ class _Vars(NamedTuple):
     angle: int
 
 
+# The highway's view: a point of interest whose context subscription returns the vehicles
+# in the circle around the measurement section (both carriageways), widened by the margin.
+# A vehicle whose box lies in the section is always in it (the tables are the same as
+# with every vehicle subscribed, checked on both carriageways).
+SECTION_POI = "measurement_section"
+SECTION_POI_MARGIN_M = 5.0
+
+
 def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
                      stats: dict[str, int],
                      record: Callable[[Any, _Vars, int], None], *,
-                     persons: bool = False) -> dict[int, tuple[float, float, str]]:
+                     persons: bool = False,
+                     view: tuple[float, float, float] | None = None
+                     ) -> dict[int, tuple[float, float, str]]:
     """Run `n_steps` libsumo steps of `cmd`; `record(libsumo, vars, step)` after each.
 
     Every departing vehicle is subscribed to position, speed, acceleration and angle
-    (persons, with `persons=True`, to position, speed and angle); collisions and
-    teleports are summed into `stats`. Returns {numeric id: (length, width, class)}
-    (class "pedestrian" for persons).
+    (persons, with `persons=True`, to position, speed and angle). With `view` = (x, y,
+    radius) instead, only the vehicles within that circle are: one context subscription
+    of a point of interest `SECTION_POI` there (`ls.poi.getContextSubscriptionResults`),
+    so that the vehicles outside it cost nothing to fetch. Collisions and teleports are
+    summed into `stats`. Returns {numeric id: (length, width, class)} of every departed
+    agent (class "pedestrian" for persons).
     """
     sizes: dict[int, tuple[float, float, str]] = {}
     with _Session(cmd) as ls:
@@ -183,12 +230,17 @@ def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
         veh, per, sim = ls.vehicle, ls.person, ls.simulation
         vwant = (v.pos, v.speed, v.acc, v.angle)
         pwant = (v.pos, v.speed, v.angle)
+        if view is not None:
+            ls.poi.add(SECTION_POI, float(view[0]), float(view[1]), (0, 0, 0, 0))
+            ls.poi.subscribeContext(SECTION_POI, tc.CMD_GET_VEHICLE_VARIABLE,
+                                    float(view[2]), vwant)
         bar = _progress(n_steps, desc, progress)
         try:
             for step in range(n_steps):
                 ls.simulationStep()
                 for vid in sim.getDepartedIDList():
-                    veh.subscribe(vid, vwant)
+                    if view is None:
+                        veh.subscribe(vid, vwant)
                     sizes[_num_id(vid)] = (veh.getLength(vid), veh.getWidth(vid),
                                            veh.getVehicleClass(vid))
                 if persons:
@@ -208,17 +260,19 @@ def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
 
 
 def _append_rows(rows: list[tuple], results: dict, frame: int, v: _Vars, *,
-                 accel: bool = True, keep: Callable[[float], bool] | None = None) -> None:
+                 accel: bool = True, x_range: tuple[float, float] | None = None) -> None:
     """Append (frame, id, x, y, speed, accel, angle) per subscribed agent.
 
-    `accel=False` (persons: no acceleration subscription) writes NaN; `keep(x)` filters
-    on the front-bumper x.
+    `accel=False` (persons: no acceleration subscription) writes NaN; `x_range` = (lo,
+    hi) keeps the agents whose front-bumper x lies in [lo, hi].
     """
+    pos, speed, acc, angle = v.pos, v.speed, v.acc, v.angle
+    lo, hi = x_range if x_range is not None else (-np.inf, np.inf)
     for sid, d in results.items():
-        x, y = d[v.pos]
-        if keep is None or keep(x):
-            rows.append((frame, _num_id(sid), x, y, d[v.speed],
-                         d[v.acc] if accel else np.nan, d[v.angle]))
+        x, y = d[pos]
+        if lo <= x <= hi:
+            rows.append((frame, int(sid[1:]), x, y, d[speed], d[acc] if accel else np.nan,
+                         d[angle]))
 
 
 def _raw_arrays(rows: list[tuple], sizes: dict) -> dict[str, np.ndarray]:
@@ -347,33 +401,50 @@ def _finish_meta(table: TrackTable, counts: dict, stats: dict, route_summary: di
 
 
 def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = True, *,
-                     warmup_s: float = 120.0, recording: int = 1,
-                     demand: sc.HighwayDemand | None = None,
+                     both_directions: bool = True, opposite_lanes: int | None = None,
+                     opposite_on_ramp: bool | None = None, warmup_s: float = 120.0,
+                     recording: int = 1, demand: sc.HighwayDemand | None = None,
+                     opposite_demand: sc.HighwayDemand | None = None,
                      layout: sc.HighwayLayout | None = None, slowdowns: bool = True,
                      slowdown_mean_gap_s: float = 25.0, lanechange_duration: float = 4.0,
                      progress: bool = True,
                      keep_inputs: str | Path | None = None) -> TrackTable:
     """Simulate the highway and return the measurement section's tracks at 10 Hz.
 
-    `keep_inputs`: a folder to copy the plain SUMO inputs into (nodes, edges,
-    connections, routes, config). Counts and parameters are in the table's meta.
+    Both carriageways by default (`both_directions`; the opposite one with
+    `opposite_lanes`, `opposite_on_ramp`, `opposite_demand`, each None = as the first);
+    `both_directions=False` is the old single-carriageway scene. `layout`, when given,
+    replaces lanes, on_ramp and the direction arguments. `keep_inputs`: a folder to copy
+    the plain SUMO inputs into (nodes, edges, connections, routes, config). Counts and
+    parameters are in the table's meta.
     """
     _check_sumo()
-    layout = layout or sc.HighwayLayout(lanes=lanes, on_ramp=on_ramp)
+    layout = layout or sc.HighwayLayout(lanes=lanes, on_ramp=on_ramp,
+                                        both_directions=both_directions,
+                                        opposite_lanes=opposite_lanes,
+                                        opposite_on_ramp=opposite_on_ramp)
     demand = demand or sc.HighwayDemand()
-    rng_routes, rng_events = _seeds(seed, 2)
+    opposite_demand = (opposite_demand or demand) if layout.both_directions else None
+    # Direction 2 draws from the first two streams, as the single carriageway always did.
+    rng_routes, rng_events, rng_routes_1, rng_events_1 = _seeds(seed, 4)
     n_frames = _num_frames(minutes, HIGHWAY_RATE_HZ)
     n_warm = max(1, int(round(warmup_s / STEP_S)))
     # Frame f (1-based) is the state after step n_warm + f - 2 (0-based), i.e. at time
     # n_warm * STEP_S + (f - 1) / rate.
     n_steps = n_warm + n_frames - 1
     total_s = n_steps * STEP_S
-    events = (plan_slowdowns(rng_events, layout, warmup_s, total_s, slowdown_mean_gap_s)
-              if slowdowns else [])
+    events: list[Slowdown] = []
+    if slowdowns:
+        for d, rng in ((2, rng_events), (1, rng_events_1)):
+            if d in layout.directions:
+                events += plan_slowdowns(rng, layout.carriageway(d), warmup_s, total_s,
+                                         slowdown_mean_gap_s, direction=d)
 
     def inputs(work: Path, end: float):
         net = sc.write_highway_network(layout, work)
-        return (net, *sc.write_highway_routes(layout, demand, end, rng_routes, work))
+        return (net, *sc.write_highway_routes(
+            layout, demand, end, rng_routes, work, opposite_demand=opposite_demand,
+            opposite_rng=rng_routes_1 if layout.both_directions else None))
 
     (raw, sizes, stats), route_summary, wall = _simulate_in_workdir(
         "highway", inputs, lambda cmd: _run_highway(cmd, layout, n_warm, n_steps, events,
@@ -382,23 +453,34 @@ def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = 
         keep_inputs=keep_inputs,
         keep_names=("highway.nod.xml", "highway.edg.xml", "highway.con.xml",
                     "highway.rou.xml", "highway.sumocfg"))
-    table = _highway_table(raw, sizes, layout, recording)
-    _finish_meta(table, _highway_counts(table), stats, route_summary, {
+    table, lane_index = _highway_table(raw, sizes, layout, recording)
+    _finish_meta(table, _highway_counts(table, lane_index, layout), stats, route_summary, {
         "scenario": "highway", "minutes": minutes, "seed": int(seed), "lanes": layout.lanes,
-        "on_ramp": layout.on_ramp, "warmup_s": warmup_s, "recording": recording,
+        "on_ramp": layout.on_ramp, "both_directions": layout.both_directions,
+        "warmup_s": warmup_s, "recording": recording,
         "step_s": STEP_S, "lanechange_duration_s": lanechange_duration,
         "slowdowns": slowdowns, "slowdown_mean_gap_s": slowdown_mean_gap_s,
         "layout": dataclasses.asdict(layout),
         "demand": dataclasses.asdict(demand),
+        "opposite_demand": (dataclasses.asdict(opposite_demand) if opposite_demand
+                            else None),
     }, total_s, n_frames / HIGHWAY_RATE_HZ, wall, warmup_s=n_warm * STEP_S)
     return table
+
+
+def _section_view(layout: sc.HighwayLayout) -> tuple[float, float, float]:
+    """(x, y, radius) of a circle around the measurement section of every carriageway."""
+    w = layout.lane_width
+    y_lo = -layout.carriageway(2).num_section_lanes * w
+    y_hi = (layout.median + layout.carriageway(1).num_section_lanes * w
+            if layout.both_directions else 0.0)
+    radius = float(np.hypot(0.5 * layout.section_len, 0.5 * (y_hi - y_lo)))
+    return layout.section_centre, 0.5 * (y_lo + y_hi), radius + SECTION_POI_MARGIN_M
 
 
 def _run_highway(cmd, layout: sc.HighwayLayout, n_warm: int, n_steps: int,
                  events: list[Slowdown], progress: bool):
     lo, hi = layout.section_start, layout.section_end
-    markings = layout.lane_markings()
-    shift = int(layout.on_ramp)
     rows: list[tuple] = []
     pending = sorted(events, key=lambda e: e.step)
     actions: list[tuple[int, str, str, float]] = []  # (step, kind, vid, value)
@@ -407,37 +489,45 @@ def _run_highway(cmd, layout: sc.HighwayLayout, n_warm: int, n_steps: int,
     def record(ls, v: _Vars, step: int) -> None:
         nonlocal actions
         frame = step - n_warm + 2
-        due = bool(pending) and pending[0].step <= step
-        if frame < 1 and not due:
-            return  # warm-up: nothing to record
-        res = ls.vehicle.getAllSubscriptionResults()
-        while pending and pending[0].step <= step:
-            ev = pending.pop(0)
-            if _start_slowdown(ls, ev, res, markings, shift, v.pos, v.speed, step, actions):
-                stats["slowdown_events"] += 1
+        if pending and pending[0].step <= step:
+            # Who is where now: every vehicle (disturbances pick beyond the section too).
+            veh = ls.vehicle
+            everyone = {vid: (veh.getPosition(vid), veh.getSpeed(vid))
+                        for vid in sorted(veh.getIDList())}
+            while pending and pending[0].step <= step:
+                ev = pending.pop(0)
+                if _start_slowdown(ls, ev, everyone, layout, step, actions):
+                    stats["slowdown_events"] += 1
         if actions:
             actions = _due_actions(ls, actions, step)
         if frame >= 1:
-            # Front bumper in the section.
-            _append_rows(rows, res, frame, v, keep=lambda x: lo <= x <= hi)
+            # Front bumper in the section (the view holds every vehicle there).
+            _append_rows(rows, ls.poi.getContextSubscriptionResults(SECTION_POI), frame, v,
+                         x_range=(lo, hi))
 
-    sizes = _step_simulation(cmd, n_steps, "highway", progress, stats, record)
+    sizes = _step_simulation(cmd, n_steps, "highway", progress, stats, record,
+                             view=_section_view(layout))
     return rows, sizes, stats
 
 
-def _start_slowdown(ls, ev: Slowdown, res, markings, shift, var_pos, var_speed, step,
-                    actions) -> bool:
+def _start_slowdown(ls, ev: Slowdown, everyone: dict, layout: sc.HighwayLayout, step: int,
+                    actions: list) -> bool:
+    """Slow down the vehicle of `ev`'s carriageway and lane nearest its x (within 60 m)."""
+    cw = layout.carriageway(ev.direction)
+    markings = cw.lane_markings()
+    want_lane = ev.lane + int(cw.on_ramp)  # section lane index (acceleration lane = 0)
     best, best_d = None, 1e9
-    want_lane = ev.lane + shift  # section lane index (acceleration lane = 0 with a ramp)
-    for vid, d in res.items():
-        x, y = d[var_pos]
-        dx = abs(x - ev.x)
-        if dx < 60.0 and dx < best_d and int(lane_from_y(np.array([y]), markings)[0]) == \
+    for vid, ((x, y), _speed) in everyone.items():
+        if int(layout.direction_of(y)) != ev.direction:
+            continue
+        xl, yl = layout.to_local(ev.direction, x, y)
+        dx = abs(float(xl) - ev.x)
+        if dx < 60.0 and dx < best_d and int(lane_from_y(np.array([yl]), markings)[0]) == \
                 want_lane:
             best, best_d = vid, dx
     if best is None:
         return False
-    v0 = float(res[best][var_speed])
+    v0 = float(everyone[best][1])
     target = max(v0 * ev.factor, 1.0)
     ramp_s = max((v0 - target) / ev.decel, 0.5)
     try:
@@ -463,11 +553,52 @@ def _due_actions(ls, actions, step):
     return keep
 
 
-def _highway_table(rows, sizes, layout: sc.HighwayLayout, recording: int) -> TrackTable:
+class HighdImage(NamedTuple):
+    """Where the simulated carriageways lie in highD's image frame (metres, y down).
+
+    image x = SUMO x - section start; image y = `y_top` - SUMO y. `upper` / `lower`: image
+    y of direction 1's / 2's lane lines, ascending; `first_lower`: laneId of direction
+    2's median-side lane (laneIds count the strips between all lines from the top: 1
+    above the first upper line, then the upper lanes, the median, the lower lanes).
+    """
+
+    y_top: float
+    upper: list[float]
+    lower: list[float]
+    first_lower: int
+
+
+def highd_image(layout: sc.HighwayLayout) -> HighdImage:
+    """The image placement of a two-carriageway layout: the topmost line at image y
+    `writers.UPPER_TOP_Y`, as the writer lays out a single carriageway."""
+    w, m = layout.lane_width, layout.median
+    n1 = layout.carriageway(1).num_section_lanes
+    n2 = layout.carriageway(2).num_section_lanes
+    y_top = m + n1 * w + writers.UPPER_TOP_Y
+    upper = [y_top - (m + k * w) for k in range(n1, -1, -1)]
+    lower = [y_top + k * w for k in range(n2 + 1)]
+    return HighdImage(y_top, upper, lower, len(upper) + 2)
+
+
+def carriageway_lane_ids(layout: sc.HighwayLayout, direction: int) -> list[int]:
+    """highD laneIds of a carriageway's section lanes, SUMO lane index order (0 first =
+    rightmost: the acceleration lane with a ramp), for a two-carriageway layout."""
+    n = layout.carriageway(direction).num_section_lanes
+    if direction == 1:
+        return [2 + j for j in range(n)]  # the top strip is direction 1's rightmost lane
+    first_lower = highd_image(layout).first_lower
+    return [first_lower + (n - 1 - j) for j in range(n)]
+
+
+def _highway_table(rows, sizes, layout: sc.HighwayLayout,
+                   recording: int) -> tuple[TrackTable, np.ndarray]:
+    """(table, SUMO lane index per table row: 0 = its carriageway's rightmost lane)."""
     a = _raw_arrays(rows, sizes)
-    sid, frame, length, xc = a["sid"], a["frame"], a["length"], a["xc"]
+    sid, frame, length = a["sid"], a["frame"], a["length"]
+    direction = layout.direction_of(a["yc"])
+    xl, yl, hl = layout.to_local(direction, a["xc"], a["yc"], a["heading"])
     lo, hi = layout.section_start, layout.section_end
-    inside = (xc - 0.5 * length >= lo) & (xc + 0.5 * length <= hi)
+    inside = (xl - 0.5 * length >= lo) & (xl + 0.5 * length <= hi)
     sel = np.flatnonzero(inside)
     # One contiguous run per vehicle (its first), as highD tracks.
     order = sel[np.lexsort((frame[sel], sid[sel]))]
@@ -479,38 +610,75 @@ def _highway_table(rows, sizes, layout: sc.HighwayLayout, recording: int) -> Tra
     order = order[run_id == first_run_id]
     # highD-style ids: 1.. in order of first appearance (then SUMO departure order).
     agent, uniq, new_id = _renumber(sid[order], frame[order])
+    by_agent = np.lexsort((frame[order], agent))  # the table's row order
+    order, agent = order[by_agent], agent[by_agent]
+    d_o = direction[order]
+    lane_index = np.zeros(len(order), np.int32)
+    for d in layout.directions:
+        m = d_o == d
+        lane_index[m] = lane_from_y(yl[order][m], layout.carriageway(d).lane_markings())
     is_truck = np.array([sizes[s][2] in ("truck", "trailer", "bus", "coach")
                          for s in sid[order]], bool)
-    markings = layout.lane_markings()
-    cols_out = _table_columns(
-        a, order, agent, recording, HIGHWAY_RATE_HZ,
-        x=xc[order] - lo,
-        lane=lane_from_y(a["yc"][order], markings),
-        lane_sign=np.full(len(order), -1, np.int8),
-        agent_type=np.where(is_truck, int(AgentType.TRUCK), int(AgentType.CAR)))
+    kind = np.where(is_truck, int(AgentType.TRUCK), int(AgentType.CAR))
     meta = {
         "source": "sumo_highway",
         "frame_rate": HIGHWAY_RATE_HZ,
-        "lane_markings": {int(recording): markings},
         "section_length_m": layout.section_len,
         "speed_limit_mps": layout.speed_limit,
-        "num_main_lanes": layout.lanes,
-        "acceleration_lane": 0 if layout.on_ramp else None,
-        "sumo_ids": {int(new_id[i]): f"v{int(uniq[i])}" for i in range(len(uniq))},
     }
-    return TrackTable(cols_out, meta).sorted()
+    if not layout.both_directions:
+        cols_out = _table_columns(
+            a, order, agent, recording, HIGHWAY_RATE_HZ,
+            x=a["xc"][order] - lo, lane=lane_index,
+            lane_sign=np.full(len(order), -1, np.int8), agent_type=kind,
+            direction=np.full(len(order), 2, np.int8))
+        meta.update({
+            "lane_markings": {int(recording): layout.lane_markings()},
+            "num_main_lanes": layout.lanes,
+            "acceleration_lane": 0 if layout.on_ramp else None,
+        })
+    else:
+        # highD's normalised frame, as `read_highd` gives the written files back: image
+        # x, y (y down), then direction 2: (x, -y); direction 1: (-x, y).
+        img = highd_image(layout)
+        d1 = d_o == 1
+        x_img = a["xc"][order] - lo
+        y_img = img.y_top - a["yc"][order]
+        ids = {d: np.asarray(carriageway_lane_ids(layout, d)) for d in (1, 2)}
+        cols_out = _table_columns(
+            a, order, agent, recording, HIGHWAY_RATE_HZ,
+            x=np.where(d1, -x_img, x_img), y=np.where(d1, y_img, -y_img),
+            heading=hl[order],
+            lane=np.where(d1, ids[1][np.minimum(lane_index, len(ids[1]) - 1)],
+                          ids[2][np.minimum(lane_index, len(ids[2]) - 1)]),
+            lane_sign=np.where(d1, -1, 1).astype(np.int8), agent_type=kind,
+            direction=d_o.astype(np.int8))
+        meta.update({
+            "lane_markings": {int(recording): {"upper": sorted(img.upper),
+                                               "lower": sorted(-v for v in img.lower)}},
+            "carriageways": {d: {
+                "main_lanes": layout.carriageway(d).lanes,
+                "lane_ids": [int(i) for i in ids[d]],
+                "acceleration_lane": (int(ids[d][0]) if layout.carriageway(d).on_ramp
+                                      else None)} for d in (1, 2)},
+        })
+    meta["sumo_ids"] = {int(new_id[i]): f"v{int(uniq[i])}" for i in range(len(uniq))}
+    table = TrackTable(cols_out, meta)
+    return table, lane_index
 
 
-def _highway_counts(table: TrackTable) -> dict[str, Any]:
-    agent, lane, typ = table["agent"], table["lane"], table["agent_type"]
+def _highway_counts(table: TrackTable, lane_index: np.ndarray,
+                    layout: sc.HighwayLayout) -> dict[str, Any]:
+    """Counts over the table; lane changes and merges from the SUMO lane index."""
+    agent, typ, direction = table["agent"], table["agent_type"], table["direction"]
     same = np.r_[False, agent[1:] == agent[:-1]]
-    change = same & np.r_[False, lane[1:] != lane[:-1]]
-    merge = change & np.r_[False, lane[:-1] == 0] if table.meta.get("acceleration_lane") == 0 \
-        else np.zeros(len(agent), bool)
+    change = same & np.r_[False, lane_index[1:] != lane_index[:-1]]
+    ramp = np.isin(direction, [d for d in layout.directions if layout.carriageway(d).on_ramp])
+    merge = change & np.r_[False, (lane_index[:-1] == 0) & ramp[:-1]]
     ids, first = np.unique(agent, return_index=True)
     trucks = int(np.sum(typ[first] == int(AgentType.TRUCK)))
     accel = table["accel"]
-    return {
+    counts = {
         "vehicles": len(ids),
         "cars": len(ids) - trucks,
         "trucks": trucks,
@@ -523,6 +691,12 @@ def _highway_counts(table: TrackTable) -> dict[str, Any]:
         "rows_accelerating_above_0.5mps2": int(np.sum(accel > 0.5)),
         "min_speed_mps": float(table["speed"].min()) if len(table) else 0.0,
     }
+    if layout.both_directions:
+        for d in (1, 2):
+            m = direction == d
+            counts[f"vehicles_direction_{d}"] = len(np.unique(agent[m]))
+            counts[f"lane_changes_direction_{d}"] = int(change[m].sum())
+    return counts
 
 
 # --------------------------------------------------------------------------- urban
@@ -718,12 +892,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-ramp", action="store_true", help="highway without the on-ramp")
     p.add_argument("--warmup", type=float, default=None, help="warm-up seconds (not recorded)")
     p.add_argument("--recording", type=int, default=1, help="recording id (file prefix NN)")
+    p.add_argument("--one-direction", action="store_true",
+                   help="highway: one carriageway only (highD drivingDirection 2), the old "
+                        "scene; default: both, as highD")
+    p.add_argument("--opposite-lanes", type=int, default=None,
+                   help="highway: main lanes of the opposite carriageway (default: --lanes)")
+    p.add_argument("--opposite-no-ramp", action="store_true",
+                   help="highway: the opposite carriageway without its on-ramp (default: "
+                        "it has one when the first has)")
     d = sc.HighwayDemand()
     p.add_argument("--flow-per-lane", type=float, default=d.flow_per_lane,
                    help="highway demand, veh/h per main lane (3 lanes flowed at 1100; "
                         "wide roads saturate their left lanes sooner)")
     p.add_argument("--ramp-flow", type=float, default=d.ramp_flow, help="on-ramp veh/h")
     p.add_argument("--truck-share", type=float, default=d.truck_share)
+    for name, what in (("flow-per-lane", "veh/h per main lane"), ("ramp-flow", "on-ramp veh/h"),
+                       ("truck-share", "truck share")):
+        p.add_argument(f"--opposite-{name}", type=float, default=None,
+                       help=f"highway: the opposite carriageway's {what} (default: "
+                            f"--{name})")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     kw: dict[str, Any] = {"recording": args.recording, "progress": not args.no_progress}
@@ -732,6 +919,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenario == "highway":
         kw["demand"] = sc.HighwayDemand(flow_per_lane=args.flow_per_lane,
                                         ramp_flow=args.ramp_flow, truck_share=args.truck_share)
+        if args.one_direction:
+            kw["both_directions"] = False
+        else:
+            kw["opposite_lanes"] = args.opposite_lanes
+            kw["opposite_on_ramp"] = False if args.opposite_no_ramp else None
+            kw["opposite_demand"] = dataclasses.replace(kw["demand"], **{
+                k: v for k, v in (("flow_per_lane", args.opposite_flow_per_lane),
+                                  ("ramp_flow", args.opposite_ramp_flow),
+                                  ("truck_share", args.opposite_truck_share)) if v is not None})
         table = run_highway(args.out, args.minutes, args.seed, args.lanes, not args.no_ramp,
                             **kw)
     else:

@@ -3,10 +3,11 @@
 Everything here writes plain SUMO XML from numpy-seeded choices and runs `netconvert`;
 nothing runs a simulation (that is `simulate.py`). Two scenarios:
 
-highway (`HighwayLayout`): one straight carriageway along +x (SUMO x east, y north, so
-SUMO's frame already is our normalised world frame: +x direction of travel, +y to the
-driver's left). Lanes are `lane_width` wide and lie to the right of y = 0 (netconvert's
-default spreadType "right"), so the lane lines sit at y = 0, -w, -2w, ... Edges:
+highway (`HighwayLayout`): two straight carriageways side by side, one per direction of
+travel as in a highD recording, `median` metres apart. Each is built in the same "local"
+frame: SUMO x east, y north, travel along +x (so +y is the driver's left), lanes
+`lane_width` wide to the right of y = 0 (netconvert's default spreadType "right"), so
+the lane lines sit at y = 0, -w, -2w, ... (y = 0 the median-side edge). Edges:
 
     up   (0 .. ramp_x)                       `lanes` lanes
     acc  (ramp_x .. ramp_x + accel_len)      `lanes` + 1 lanes, lane 0 = acceleration lane
@@ -16,6 +17,17 @@ default spreadType "right"), so the lane lines sit at y = 0, -w, -2w, ... Edges:
 Without the ramp, `acc` has `lanes` lanes and `ramp` does not exist. The measurement
 section (highD's ~420 m drone view) starts at the merge point, so the acceleration lane
 and the merges are in view.
+
+Direction 2 (highD's lower carriageway, eastbound, +x) lies in the local frame itself,
+with the ids it always had (up, acc, down, ramp, start, merge, ...). Direction 1 (highD's
+upper carriageway, westbound, -x; ids prefixed `d1_`) is its local layout turned by 180
+degrees about (section centre x, median / 2): SUMO (x, y) = (2 x_c - x_l, median - y_l)
+(`HighwayLayout.to_local`). Its lanes lie north of the median, y in [median, median +
+lanes w], and its merge point and acceleration lane sit at the other end of the same
+measurement section, which both carriageways share (the same x range, as in highD). Its
+lane count, ramp (`opposite_lanes`, `opposite_on_ramp`) and demand are its own; by default
+as direction 2's. `both_directions=False` builds direction 2 alone: the old
+single-carriageway scene, the same files byte for byte.
 
 urban (`UrbanLayout`): one signalised 4-arm intersection (actuated traffic light program
 from netconvert), `lanes_per_arm` lanes each way (the leftmost inbound one for left turns
@@ -140,12 +152,20 @@ class HighwayLayout:
     section_len: float = 420.0  # measurement section, starting at ramp_x
     speed_limit: float = 33.33  # m/s (120 km/h)
     ramp_speed: float = 22.22  # m/s (80 km/h)
+    # The opposite carriageway (highD's upper one, drivingDirection 1), on as in highD.
+    both_directions: bool = True
+    opposite_lanes: int | None = None  # None: `lanes`
+    opposite_on_ramp: bool | None = None  # None: `on_ramp`
+    median: float = 4.5  # metres between the carriageways' median-side edges
 
     def __post_init__(self):
-        if not 1 <= self.lanes <= 8:
-            raise ValueError(f"lanes must be in 1..8, got {self.lanes}")
+        for name, n in (("lanes", self.lanes), ("opposite_lanes", self.opposite_lanes)):
+            if n is not None and not 1 <= n <= 8:
+                raise ValueError(f"{name} must be in 1..8, got {n}")
         if self.section_start + self.section_len > self.length - 100:
             raise ValueError("measurement section must end at least 100 m before the road end")
+        if not self.median > 0:
+            raise ValueError(f"median must be > 0, got {self.median}")
 
     @property
     def section_start(self) -> float:
@@ -156,6 +176,10 @@ class HighwayLayout:
         return self.section_start + self.section_len
 
     @property
+    def section_centre(self) -> float:
+        return self.section_start + 0.5 * self.section_len
+
+    @property
     def num_section_lanes(self) -> int:
         """Lanes in the measurement section: main lanes plus the acceleration lane."""
         return self.lanes + int(self.on_ramp)
@@ -164,46 +188,113 @@ class HighwayLayout:
         """World y of the lane lines in view, left (y = 0) to right (most negative)."""
         return [-k * self.lane_width for k in range(self.num_section_lanes + 1)]
 
+    @property
+    def directions(self) -> tuple[int, ...]:
+        """The highD drivingDirections simulated: (2, 1), or (2,) for one carriageway."""
+        return (2, 1) if self.both_directions else (2,)
 
-def write_highway_network(layout: HighwayLayout, workdir: Path) -> Path:
-    """Plain nodes/edges/connections XML -> `highway.net.xml` via netconvert."""
-    workdir = Path(workdir)
-    n, w, x0 = layout.lanes, layout.lane_width, layout.ramp_x
-    x1 = x0 + layout.accel_len
-    nodes = [
-        "<nodes>",
-        '  <node id="start" x="0.00" y="0.00"/>',
-        f'  <node id="merge" x="{_f(x0)}" y="0.00"/>',
-        f'  <node id="accend" x="{_f(x1)}" y="0.00"/>',
-        f'  <node id="end" x="{_f(layout.length)}" y="0.00"/>',
-    ]
-    acc_lanes = n + int(layout.on_ramp)
-    sp = _f(layout.speed_limit)
+    def carriageway(self, direction: int) -> HighwayLayout:
+        """One carriageway's layout in its local frame (`lanes`, `on_ramp` its own)."""
+        one = {"both_directions": False, "opposite_lanes": None, "opposite_on_ramp": None}
+        if direction == 2:
+            return dataclasses.replace(self, **one)
+        if direction != 1 or not self.both_directions:
+            raise ValueError(f"no carriageway for drivingDirection {direction}")
+        on_ramp = self.on_ramp if self.opposite_on_ramp is None else self.opposite_on_ramp
+        return dataclasses.replace(self, lanes=self.opposite_lanes or self.lanes,
+                                   on_ramp=bool(on_ramp), **one)
+
+    def direction_of(self, y) -> np.ndarray:
+        """drivingDirection (1 or 2) of SUMO y: north of the median's middle is 1."""
+        y = np.asarray(y, np.float64)
+        if not self.both_directions:
+            return np.full(y.shape, 2, np.int8)
+        return np.where(y > 0.5 * self.median, 1, 2).astype(np.int8)
+
+    def to_local(self, direction, x, y, heading=None):
+        """SUMO x, y (and heading, radians) -> that carriageway's local frame.
+
+        The identity for direction 2; for direction 1 the 180-degree turn about (section
+        centre, median / 2), which is its own inverse (so it also maps local -> SUMO).
+        """
+        d1 = np.asarray(direction) == 1
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        xl = np.where(d1, 2.0 * self.section_centre - x, x)
+        yl = np.where(d1, self.median - y, y)
+        if heading is None:
+            return xl, yl
+        h = np.asarray(heading, np.float64)
+        return xl, yl, np.where(d1, (h + 2.0 * np.pi) % (2.0 * np.pi) - np.pi, h)
+
+
+# Edge and node id prefix of each drivingDirection's carriageway.
+DIRECTION_PREFIX = {2: "", 1: "d1_"}
+
+
+def _carriageway_xml(cw: HighwayLayout, prefix: str, place) -> tuple[list, list, list]:
+    """Node, edge and connection lines of one carriageway; `place(x, y)` -> SUMO x, y."""
+    n, w, x0 = cw.lanes, cw.lane_width, cw.ramp_x
+    x1 = x0 + cw.accel_len
+
+    def pt(x, y):
+        px, py = place(x, y)
+        return f"{_f(px)},{_f(py)}"
+
+    def node(name, x, y):
+        px, py = place(x, y)
+        return f'  <node id="{prefix}{name}" x="{_f(px)}" y="{_f(py)}"/>'
+
+    nodes = [node("start", 0.0, 0.0), node("merge", x0, 0.0), node("accend", x1, 0.0),
+             node("end", cw.length, 0.0)]
+    acc_lanes = n + int(cw.on_ramp)
+    sp = _f(cw.speed_limit)
+    up, acc, down, ramp = (prefix + e for e in ("up", "acc", "down", "ramp"))
     edges = [
-        "<edges>",
-        f'  <edge id="up" from="start" to="merge" numLanes="{n}" speed="{sp}" width="{_f(w)}"/>',
-        f'  <edge id="acc" from="merge" to="accend" numLanes="{acc_lanes}" speed="{sp}" '
-        f'width="{_f(w)}"/>',
-        f'  <edge id="down" from="accend" to="end" numLanes="{n}" speed="{sp}" width="{_f(w)}"/>',
+        f'  <edge id="{up}" from="{prefix}start" to="{prefix}merge" numLanes="{n}" '
+        f'speed="{sp}" width="{_f(w)}"/>',
+        f'  <edge id="{acc}" from="{prefix}merge" to="{prefix}accend" numLanes="{acc_lanes}" '
+        f'speed="{sp}" width="{_f(w)}"/>',
+        f'  <edge id="{down}" from="{prefix}accend" to="{prefix}end" numLanes="{n}" '
+        f'speed="{sp}" width="{_f(w)}"/>',
     ]
-    shift = int(layout.on_ramp)
-    cons = ["<connections>"]
+    shift = int(cw.on_ramp)
+    cons = []
     for i in range(n):
-        cons.append(f'  <connection from="up" to="acc" fromLane="{i}" toLane="{i + shift}"/>')
-        cons.append(f'  <connection from="acc" to="down" fromLane="{i + shift}" toLane="{i}"/>')
-    if layout.on_ramp:
+        cons.append(f'  <connection from="{up}" to="{acc}" fromLane="{i}" toLane="{i + shift}"/>')
+        cons.append(f'  <connection from="{acc}" to="{down}" fromLane="{i + shift}" '
+                    f'toLane="{i}"/>')
+    if cw.on_ramp:
         # The ramp's left edge line ends on the road's right edge (y = -n w), parallel to
         # the road for its last 100 m, so its lane continues straight into acc lane 0.
         yr = -n * w
         rx0 = max(x0 - 350.0, 10.0)
-        nodes.append(f'  <node id="rampstart" x="{_f(rx0)}" y="{_f(yr - 35.0)}"/>')
-        shape = (f"{_f(rx0)},{_f(yr - 35.0)} {_f(x0 - 100.0)},{_f(yr - 1.0)} "
-                 f"{_f(x0 - 20.0)},{_f(yr)} {_f(x0)},{_f(yr)}")
+        nodes.append(node("rampstart", rx0, yr - 35.0))
+        shape = f"{pt(rx0, yr - 35.0)} {pt(x0 - 100.0, yr - 1.0)} {pt(x0 - 20.0, yr)} {pt(x0, yr)}"
         edges.append(
-            f'  <edge id="ramp" from="rampstart" to="merge" numLanes="1" '
-            f'speed="{_f(layout.ramp_speed)}" width="{_f(w)}" shape="{shape}"/>'
+            f'  <edge id="{ramp}" from="{prefix}rampstart" to="{prefix}merge" numLanes="1" '
+            f'speed="{_f(cw.ramp_speed)}" width="{_f(w)}" shape="{shape}"/>'
         )
-        cons.append('  <connection from="ramp" to="acc" fromLane="0" toLane="0"/>')
+        cons.append(f'  <connection from="{ramp}" to="{acc}" fromLane="0" toLane="0"/>')
+    return nodes, edges, cons
+
+
+def write_highway_network(layout: HighwayLayout, workdir: Path) -> Path:
+    """Plain nodes/edges/connections XML -> `highway.net.xml` via netconvert.
+
+    Direction 2's carriageway first (as it always was), then with `both_directions`
+    direction 1's, turned about the section centre (`HighwayLayout.to_local`).
+    """
+    workdir = Path(workdir)
+    nodes, edges, cons = ["<nodes>"], ["<edges>"], ["<connections>"]
+    for d in layout.directions:
+        def place(x, y, d=d):
+            px, py = layout.to_local(d, x, y)
+            return float(px), float(py)
+
+        part = _carriageway_xml(layout.carriageway(d), DIRECTION_PREFIX[d], place)
+        for lines, new in zip((nodes, edges, cons), part, strict=True):
+            lines += new
     nodes.append("</nodes>")
     edges.append("</edges>")
     cons.append("</connections>")
@@ -286,35 +377,68 @@ def _poisson_times(rng: np.random.Generator, rate_per_s: float, duration: float)
     return np.round(t[t < duration], 1)
 
 
-def write_highway_routes(layout: HighwayLayout, demand: HighwayDemand, duration: float,
-                         rng: np.random.Generator, workdir: Path) -> tuple[Path, dict]:
-    """vTypes and one `<vehicle>` per departure, all drawn from `rng`.
+def _carriageway_departures(cw: HighwayLayout, demand: HighwayDemand, types: HighwayDemand,
+                            duration: float, rng: np.random.Generator, prefix: str,
+                            lines: list[str]) -> list[tuple]:
+    """One carriageway's routes (appended to `lines`) and its departures, from `rng`.
 
-    Returns the route file and a summary (vehicles per route, trucks).
+    Departures: (time, stream, route, vType, is_truck), in time order; vType indices
+    are drawn among `types`' car and truck types.
     """
-    lines = ["<routes>", *highway_vtypes(rng, demand)]
-    lines.append('  <route id="main" edges="up acc down"/>')
-    streams = [("main", demand.flow_per_lane * layout.lanes)]
-    if layout.on_ramp:
-        lines.append('  <route id="onramp" edges="ramp acc down"/>')
-        streams.append(("onramp", demand.ramp_flow))
+    lines.append(f'  <route id="{prefix}main" edges="{prefix}up {prefix}acc {prefix}down"/>')
+    streams = [(f"{prefix}main", demand.flow_per_lane * cw.lanes)]
+    if cw.on_ramp:
+        lines.append(f'  <route id="{prefix}onramp" edges="{prefix}ramp {prefix}acc '
+                     f'{prefix}down"/>')
+        streams.append((f"{prefix}onramp", demand.ramp_flow))
     deps = []
     for si, (route, flow) in enumerate(streams):
         for t in _poisson_times(rng, flow / 3600.0, duration):
             deps.append((float(t), si, route))
     deps.sort(key=lambda d: (d[0], d[1]))
     truck = rng.random(len(deps)) < demand.truck_share
-    car_k = rng.integers(demand.num_car_types, size=len(deps))
-    truck_k = rng.integers(demand.num_truck_types, size=len(deps))
-    for k, (t, _si, route) in enumerate(deps):
-        vtype = f"truck{truck_k[k]}" if truck[k] else f"car{car_k[k]}"
-        lane = "free" if route == "main" else "0"
+    car_k = rng.integers(types.num_car_types, size=len(deps))
+    truck_k = rng.integers(types.num_truck_types, size=len(deps))
+    return [(t, si, route, f"truck{truck_k[k]}" if truck[k] else f"car{car_k[k]}",
+             bool(truck[k])) for k, (t, si, route) in enumerate(deps)]
+
+
+def write_highway_routes(layout: HighwayLayout, demand: HighwayDemand, duration: float,
+                         rng: np.random.Generator, workdir: Path, *,
+                         opposite_demand: HighwayDemand | None = None,
+                         opposite_rng: np.random.Generator | None = None) -> tuple[Path, dict]:
+    """vTypes and one `<vehicle>` per departure, for each carriageway of `layout`.
+
+    Direction 2 draws its types and departures from `rng` exactly as the single
+    carriageway always did; direction 1 (with `both_directions`) draws its departures
+    from `opposite_rng` with `opposite_demand` (default `demand`: its flows and truck
+    share), among the same vehicle types. Vehicles are numbered v0, v1, ... in departure
+    order over both. Returns the route file and a summary (departures, trucks, ramp
+    departures; per direction with two).
+    """
+    lines = ["<routes>", *highway_vtypes(rng, demand)]
+    per_dir = {2: _carriageway_departures(layout.carriageway(2), demand, demand, duration,
+                                          rng, DIRECTION_PREFIX[2], lines)}
+    if layout.both_directions:
+        if opposite_rng is None:
+            raise ValueError("two carriageways need opposite_rng for direction 1's demand")
+        per_dir[1] = _carriageway_departures(
+            layout.carriageway(1), opposite_demand or demand, demand, duration, opposite_rng,
+            DIRECTION_PREFIX[1], lines)
+    order = {d: i for i, d in enumerate(layout.directions)}
+    deps = sorted(((*dep, d) for d, ds in per_dir.items() for dep in ds),
+                  key=lambda e: (e[0], order[e[5]], e[1]))
+    for k, (t, _si, route, vtype, _truck, _d) in enumerate(deps):
+        lane = "free" if route.endswith("main") else "0"
         lines.append(f'  <vehicle id="v{k}" type="{vtype}" route="{route}" depart="{t:.1f}" '
                      f'departLane="{lane}" departSpeed="max"/>')
     lines.append("</routes>")
     path = _xml(lines, Path(workdir) / "highway.rou.xml")
-    summary = {"departures": len(deps), "departures_trucks": int(truck.sum()),
-               "departures_ramp": sum(1 for d in deps if d[2] == "onramp")}
+    summary = {"departures": len(deps), "departures_trucks": sum(e[4] for e in deps),
+               "departures_ramp": sum(1 for e in deps if e[2].endswith("onramp"))}
+    if layout.both_directions:
+        for d in sorted(per_dir):
+            summary[f"departures_direction_{d}"] = len(per_dir[d])
     return path, summary
 
 

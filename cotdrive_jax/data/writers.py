@@ -3,39 +3,55 @@
 highD (`write_highd`): per recording NN (two digits) three files with highD's exact column
 names, `NN_tracks.csv`, `NN_tracksMeta.csv`, `NN_recordingMeta.csv`. The input is a
 highway TrackTable in the normalised world frame (+x direction of travel, +y the driver's
-left, centre positions, metres; meta["lane_markings"][recording] = world y of the lane
-lines, left to right; the highD reader's {"upper", "lower"} form is accepted too: its
-geometry is kept and every laneId then comes from the position). It is written as
-highD's lower carriageway, drivingDirection 2 (travelling +x):
+left, centre positions, metres) in one of two forms, told apart by its lane markings:
 
-  - image-like coordinates, y pointing down: y_img = y0 - y_world, x_img = x_world; the
-    offset y0 puts the topmost (upper carriageway) marking at y = 8.5 m and leaves a
-    4.5 m median between the carriageways;
+  * one carriageway: meta["lane_markings"][recording] = world y of the lane lines, left
+    to right (a list), lanes as SUMO lane indices (lane_sign -1, 0 = rightmost). It is
+    written as highD's lower carriageway, drivingDirection 2, with y_img = y0 - y_world,
+    the offset y0 putting the topmost (upper carriageway) marking at y = 8.5 m with a
+    4.5 m median between the carriageways. lowerLaneMarkings = the table's lines;
+    upperLaneMarkings = the same main lanes mirrored across the median (an empty
+    carriageway: plausible geometry only). Rows with lane_sign -1 map as laneId =
+    first_lower + (num_lower_lanes - 1 - lane); an acceleration lane (the simulator's
+    lane 0 with a ramp) is the last lower strip, its own laneId beyond the rightmost main
+    lane. Other rows get the laneId of the strip holding their centre. No row may be of
+    direction 1 here.
+  * both carriageways, as `read_highd` gives them (and the two-carriageway simulator
+    returns): meta["lane_markings"][recording] = {"upper": [...], "lower": [...]} in the
+    reader's convention, `direction` 1 or 2 per row (0 counts as 2), `lane` the highD
+    laneId (lane_sign -1 on direction 1, +1 on direction 2; rows without one get the
+    strip holding their centre). The reader's mirroring is undone exactly:
+    direction 2: x_img = x_world, y_img = -y_world; direction 1: x_img = -x_world,
+    y_img = y_world, velocities and accelerations likewise, so reading the files back
+    gives the table again (to the files' two decimals).
+
+Both forms, in the image-like frame (y pointing down):
+
   - x, y = the bounding box's upper-left corner = centre - (length, width) / 2; `width` is
     the box extent along x (the vehicle's length), `height` along y (its width);
-  - xVelocity = speed cos(heading), yVelocity = -speed sin(heading) (image y down);
-    xAcceleration = accel cos(heading), yAcceleration = d(yVelocity)/dt per track;
+  - xVelocity, yVelocity = speed (cos, sin)(heading) mirrored as the position (direction
+    2: (+, -), direction 1: (-, +), so direction 1 has xVelocity < 0); xAcceleration =
+    accel cos(heading), mirrored the same; yAcceleration = d(yVelocity)/dt per track;
   - frames and ids as in the table (1-based from the simulator; shifted to start at 1 if
     a table starts lower); rows ordered by id, then frame, as highD;
-  - lowerLaneMarkings = the table's lines (image y, top to bottom); upperLaneMarkings =
-    the same main lanes mirrored across the median (the upper carriageway is empty in
-    simulated data: plausible geometry only). laneId counts the strips between all
-    markings from the top of the image: 1 = above the first upper line, the upper lanes,
-    the median, then the lower lanes from first_lower = len(upper) + 2 downwards, so a
-    larger laneId is further to the driver's right (highD's convention for direction 2).
-    Rows with lane_sign -1 (SUMO lane index, 0 = rightmost) map as
-    laneId = first_lower + (num_lower_lanes - 1 - lane); an acceleration lane (the
-    simulator's lane 0 with a ramp) is the last lower strip, its own laneId beyond the
-    rightmost main lane. Other rows get the laneId of the strip holding their centre;
-  - neighbours per frame from the same/left (laneId - 1)/right (laneId + 1) lane: in
-    a neighbour lane the vehicle whose box overlaps the ego's longitudinally is
-    "alongside", the next one ahead "preceding", behind "following"; 0 where none;
+  - laneId counts the strips between all markings from the top of the image: 1 = above
+    the first upper line, the upper lanes, the median, then the lower lanes from
+    first_lower = len(upper) + 2 downwards; a larger laneId is further to the driver's
+    right on direction 2 and further to the LEFT on direction 1 (highD's convention);
+  - neighbours per frame within one carriageway, from the same lane and the lanes to
+    the driver's left (direction 2: laneId - 1, direction 1: laneId + 1) and right: in a
+    neighbour lane the vehicle whose box overlaps the ego's longitudinally is
+    "alongside", the next one ahead in the direction of travel "preceding", behind
+    "following"; 0 where none;
   - dhw = gap from the ego's front bumper to the preceding vehicle's rear bumper (m),
     thw = dhw / |xVelocity|, ttc = dhw / (|xVelocity| - |precedingXVelocity|) when
-    closing in; all 0 where no preceding vehicle (or no closing speed for ttc), as highD.
-    frontSightDistance = front bumper to the section's end, backSightDistance = rear
-    bumper to its start (meta["section_length_m"], else the furthest box edge);
-  - tracksMeta: minDHW / minTHW / minTTC over the positive values, -1 where none (highD);
+    closing in; all 0 where no preceding vehicle (or no closing speed for ttc), as highD;
+    precedingXVelocity is the preceding vehicle's (signed) xVelocity.
+    frontSightDistance = front bumper to the section's end in the direction of travel,
+    backSightDistance = rear bumper to its start (meta["section_length_m"], else the
+    furthest box edge; direction 1 travels from image x = section length towards 0);
+  - tracksMeta: drivingDirection per track; min/max/meanXVelocity of the signed
+    xVelocity; minDHW / minTHW / minTTC over the positive values, -1 where none (highD);
     numLaneChanges = laneId changes along the track; class "Car" or "Truck" (buses count
     as trucks, as in highD); traveledDistance = path length of the centre;
   - recordingMeta: frameRate = the table's rate (10 for the simulator; highD says 25),
@@ -118,15 +134,18 @@ def _r2(a) -> np.ndarray:
     return np.round(np.asarray(a, np.float64), 2) + 0.0
 
 
+_NEIGHBOURS = ("preceding", "following", "leftPreceding", "leftAlongside", "leftFollowing",
+               "rightPreceding", "rightAlongside", "rightFollowing")
+
+
 def _neighbours(frame, lane_id, x, length):
     """Per row: ids' row indices (-1 none) of same-lane and left/right lane neighbours.
 
-    Direction 2 (travel +x): ahead = larger x, left lane = laneId - 1, right = laneId + 1.
+    One carriageway, `x` along its travel: ahead = larger x, left lane = `lane_id` - 1,
+    right = `lane_id` + 1 (direction 2's laneIds; direction 1's turned around).
     """
     n = len(frame)
-    out = {k: np.full(n, -1, np.int64) for k in (
-        "preceding", "following", "leftPreceding", "leftAlongside", "leftFollowing",
-        "rightPreceding", "rightAlongside", "rightFollowing")}
+    out = {k: np.full(n, -1, np.int64) for k in _NEIGHBOURS}
     if n == 0:
         return out
     span = float(x.max() - x.min()) + 10.0
@@ -186,7 +205,7 @@ def highd_tables(table: TrackTable, recording: int, *, location_id: int = 0,
     lane_from_index = True
     if isinstance(marks, dict):
         # The highD reader's {"upper": image y, "lower": world y = -image y}: keep its
-        # geometry as it is (y0 = 0); its lane column holds highD laneIds, not indices.
+        # geometry as it is (y0 = 0); its lane column holds highD laneIds, kept as they are.
         lower = np.sort(-np.asarray(marks["lower"], np.float64))
         upper = np.sort(np.asarray(marks.get("upper") or highd_markings(-lower)[0],
                                    np.float64))
@@ -202,16 +221,25 @@ def highd_tables(table: TrackTable, recording: int, *, location_id: int = 0,
     ids = ids - min(0, ids.min() - 1)
     length = sub["length"].astype(np.float64)
     width = sub["width"].astype(np.float64)
-    xc = sub["x"].astype(np.float64)
-    yc_img = y0 - sub["y"].astype(np.float64)
+    xc = sub["x"].astype(np.float64)  # world x: along each row's direction of travel
     h = sub["heading"].astype(np.float64)
     speed = sub["speed"].astype(np.float64)
     accel = sub["accel"].astype(np.float64)
     t = sub["t"].astype(np.float64)
+    # Image = (sx * world x, y0 + sy * world y): the inverse of the reader's mirroring.
+    d1 = sub["direction"] == 1
+    if d1.any() and lane_from_index:
+        raise ValueError("rows of drivingDirection 1 need the highD reader's "
+                         "{'upper': [...], 'lower': [...]} lane markings (one list per "
+                         "carriageway), not one list")
+    sx = np.where(d1, -1.0, 1.0)
+    sy = np.where(d1, 1.0, -1.0)
+    xc_img = sx * xc
+    yc_img = y0 + sy * sub["y"].astype(np.float64)
 
-    vx = speed * np.cos(h)
-    vy_img = -speed * np.sin(h)
-    ax = accel * np.cos(h)
+    vx = sx * (speed * np.cos(h))
+    vy_img = sy * (speed * np.sin(h))
+    ax = sx * (accel * np.cos(h))
     ay_img = central_difference(ids, t, vy_img)
 
     first_lower = len(upper) + 2
@@ -219,10 +247,22 @@ def highd_tables(table: TrackTable, recording: int, *, location_id: int = 0,
     all_marks = np.r_[upper, lower]
     lane_by_pos = np.searchsorted(all_marks, yc_img) + 1
     lane_sign, lane = sub["lane_sign"], sub["lane"]
-    use_idx = lane_from_index & (lane_sign == -1) & (lane >= 0) & (lane < n_lower)
-    lane_id = np.where(use_idx, first_lower + (n_lower - 1 - lane), lane_by_pos).astype(np.int64)
+    if lane_from_index:
+        use = (lane_sign == -1) & (lane >= 0) & (lane < n_lower)
+        lane_id = np.where(use, first_lower + (n_lower - 1 - lane), lane_by_pos)
+    else:  # the lane column holds highD laneIds where known
+        lane_id = np.where((lane_sign != 0) & (lane >= 1), lane, lane_by_pos)
+    lane_id = lane_id.astype(np.int64)
 
-    nb = _neighbours(frame, lane_id, xc, length)
+    # Neighbours per carriageway, in its direction of travel (world x ahead, "left" the
+    # driver's left: laneId - 1 on direction 2, laneId + 1 on direction 1).
+    nb = {k: np.full(len(sub), -1, np.int64) for k in _NEIGHBOURS}
+    for rows_d, flip in ((np.flatnonzero(~d1), False), (np.flatnonzero(d1), True)):
+        if len(rows_d):
+            key = (lane_id.max() + 1 - lane_id[rows_d]) if flip else lane_id[rows_d]
+            found = _neighbours(frame[rows_d], key, xc[rows_d], length[rows_d])
+            for k, r in found.items():
+                nb[k][rows_d] = np.where(r >= 0, rows_d[np.maximum(r, 0)], -1)
     pre = nb["preceding"]
     has_pre = pre >= 0
     pj = np.where(has_pre, pre, 0)
@@ -234,19 +274,22 @@ def highd_tables(table: TrackTable, recording: int, *, location_id: int = 0,
     ttc = np.where(has_pre & (closing > 1e-3), dhw / np.maximum(closing, 1e-3), 0.0)
     pre_vx = np.where(has_pre, vx[pj], 0.0)
 
-    x_img = xc - 0.5 * length
+    x_img = xc_img - 0.5 * length
     y_img = yc_img - 0.5 * width
     section = table.meta.get("section_length_m")
     section = float(section) if section is not None else float((x_img + length).max())
+    # Sight distances along the direction of travel: direction 2's front bumper is the
+    # box's right edge (+x), direction 1's its left edge.
+    ahead = np.where(d1, x_img, section - (x_img + length))
+    behind = np.where(d1, section - (x_img + length), x_img)
     tracks = {
         "frame": frame, "id": ids, "x": x_img, "y": y_img, "width": length, "height": width,
         "xVelocity": vx, "yVelocity": vy_img, "xAcceleration": ax, "yAcceleration": ay_img,
-        "frontSightDistance": np.maximum(section - (x_img + length), 0.0),
-        "backSightDistance": np.maximum(x_img, 0.0),
+        "frontSightDistance": np.maximum(ahead, 0.0),
+        "backSightDistance": np.maximum(behind, 0.0),
         "dhw": dhw, "thw": thw, "ttc": ttc, "precedingXVelocity": pre_vx,
     }
-    for k in ("preceding", "following", "leftPreceding", "leftAlongside", "leftFollowing",
-              "rightPreceding", "rightAlongside", "rightFollowing"):
+    for k in _NEIGHBOURS:
         r = nb[k]
         tracks[f"{k}Id"] = np.where(r >= 0, ids[np.maximum(r, 0)], 0)
     tracks["laneId"] = lane_id
@@ -279,7 +322,7 @@ def highd_tables(table: TrackTable, recording: int, *, location_id: int = 0,
         "finalFrame": frame[last[starts]],
         "numFrames": counts,
         "class": np.where(is_truck, "Truck", "Car"),
-        "drivingDirection": np.full(len(starts), 2, np.int64),
+        "drivingDirection": np.where(d1[starts], 1, 2).astype(np.int64),
         "traveledDistance": np.add.reduceat(seg, starts),
         "minXVelocity": np.minimum.reduceat(vx, starts),
         "maxXVelocity": np.maximum.reduceat(vx, starts),
