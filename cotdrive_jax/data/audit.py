@@ -4,9 +4,13 @@
 
 A split is only a fair test when nothing the model is tested on was an input in
 training. Every window names its points: the target's and neighbours' history steps
-(inputs) and the target's future steps (what is predicted). A point is keyed by its
-content: agent id, task time step and world position rounded to `POSITION_GRID_M`, not by
-recording, so a recording duplicated under a second file name is caught too.
+(inputs) and the target's future steps (what is predicted). A point is keyed by
+(recording, agent id, task time step): exact, so two vehicles that happen to share an id
+and a place in different recordings (simulated traffic enters at the same spots) never
+count. A recording duplicated under a second file name is a different matter, found by
+its content: `copies` keys each window by (agent id, t0 step, origin on a
+`POSITION_GRID_M` grid), across recordings (prepare drops such recordings first,
+duplicates.py).
 
 Figures, per split (units: fractions of windows or points, metres):
 
@@ -47,24 +51,16 @@ STANDING_PATH_M = 1.0  # within this of its t0 position all window long: standin
 MOVING_MPS = 2.0  # "moving" for the history-behind check (m/s at t0)
 
 
-def world_xy(local: np.ndarray, origin: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Target-frame (right, forward) points (W, ..., 2) -> world x, y (float64).
-
-    Inverse of windows._rotate_into_target_frame: forward = (cos t, sin t) and right =
-    (sin t, -cos t) in world coordinates, so world = origin + right * r + forward * f.
-    """
-    extra = local.ndim - 2
-    shape = (len(theta),) + (1,) * extra
-    c = np.cos(theta.astype(np.float64)).reshape(shape)
-    s = np.sin(theta.astype(np.float64)).reshape(shape)
-    r, f = local[..., 0].astype(np.float64), local[..., 1].astype(np.float64)
-    ox = origin[:, 0].reshape(shape)
-    oy = origin[:, 1].reshape(shape)
-    return np.stack([ox + r * s + f * c, oy - r * c + f * s], -1)
+def point_keys(recording: np.ndarray, agent: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """uint64 key of (recording, agent id, task step)."""
+    h = splitmix64(np.asarray(recording, np.int64).astype(np.uint64))
+    for part in (agent, step):
+        h = splitmix64(h ^ np.asarray(part, np.int64).astype(np.uint64))
+    return h
 
 
-def point_keys(agent: np.ndarray, step: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """uint64 content key of (agent id, task step, world position on the grid)."""
+def content_keys(agent: np.ndarray, step: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """uint64 key of (agent id, task step, world position on the grid), any recording."""
     gx = np.round(xy[..., 0] / POSITION_GRID_M).astype(np.int64)
     gy = np.round(xy[..., 1] / POSITION_GRID_M).astype(np.int64)
     h = splitmix64(np.asarray(agent, np.int64).astype(np.uint64))
@@ -83,10 +79,11 @@ def input_keys(windows: dict, task: TaskSpec) -> np.ndarray:
         return np.zeros(0, np.uint64)
     h = task.hist_steps
     ids = np.concatenate([windows["agent_id"][:, None], windows["neighbour_id"]], 1)
+    shape = ids.shape + (h,)
     step = _t0_step(windows, task.rate_hz)[:, None, None] + np.arange(-(h - 1), 1)
-    xy = world_xy(windows["hist"][..., :2], windows["origin"], windows["theta"])
-    keys = point_keys(np.broadcast_to(ids[:, :, None], step.shape[:1] + ids.shape[1:] + (h,)),
-                      np.broadcast_to(step, ids.shape + (h,)), xy)
+    rec = windows["recording"][:, None, None]
+    keys = point_keys(np.broadcast_to(rec, shape), np.broadcast_to(ids[:, :, None], shape),
+                      np.broadcast_to(step, shape))
     return np.unique(keys[windows["hist_valid"]])
 
 
@@ -94,39 +91,54 @@ def future_keys(windows: dict, task: TaskSpec) -> np.ndarray:
     """(W, F) keys of the target's future points (masked ones are arbitrary)."""
     f = task.fut_steps
     step = _t0_step(windows, task.rate_hz)[:, None] + np.arange(1, f + 1)
-    xy = world_xy(windows["fut"], windows["origin"], windows["theta"])
-    return point_keys(np.broadcast_to(windows["agent_id"][:, None], step.shape), step, xy)
+    return point_keys(np.broadcast_to(windows["recording"][:, None], step.shape),
+                      np.broadcast_to(windows["agent_id"][:, None], step.shape), step)
 
 
 def copy_keys(windows: dict, task: TaskSpec) -> np.ndarray:
-    """(W,) key of (target, t0 step, origin): equal keys are the same window."""
-    return point_keys(windows["agent_id"], _t0_step(windows, task.rate_hz),
-                      windows["origin"])
+    """(W,) content key of (target, t0 step, origin): equal keys are the same window,
+    whichever recording holds it."""
+    return content_keys(windows["agent_id"], _t0_step(windows, task.rate_hz),
+                        windows["origin"])
 
 
 class LeakageCheck:
-    """Streaming: add windows of any split (a `split` field); `result()` gives the
-    fraction of distinct val / test future points that are train input points."""
+    """Streaming: add windows of any split (a `split` field). `result()` gives the
+    fraction of distinct val / test future points that are train input points;
+    `copies()` the fraction of val / test windows that are exact copies of a train
+    window (by content, across recordings). Memory: 8 bytes per distinct train input
+    point and per val / test future point and window."""
 
     def __init__(self, task: TaskSpec):
         self.task = task
         self.train = np.zeros(0, np.uint64)
+        self.train_copies = np.zeros(0, np.uint64)
         self.future = {name: np.zeros(0, np.uint64) for name in SPLITS[1:]}
+        self.windows = {name: [] for name in SPLITS[1:]}
 
     def add(self, windows: dict) -> None:
         split = windows["split"]
         train = {k: v[split == 0] for k, v in windows.items()}
         self.train = np.union1d(self.train, input_keys(train, self.task))
+        self.train_copies = np.union1d(self.train_copies, copy_keys(train, self.task))
         for i, name in enumerate(SPLITS[1:], start=1):
             part = {k: v[split == i] for k, v in windows.items()}
             if len(part["lat"]):
                 fk = future_keys(part, self.task)[part["fut_valid"]]
                 self.future[name] = np.union1d(self.future[name], fk)
+                self.windows[name].append(copy_keys(part, self.task))
 
     def result(self) -> dict[str, float]:
         out = {}
         for name, fk in self.future.items():
             out[name] = float(np.isin(fk, self.train).mean()) if len(fk) else 0.0
+        return out
+
+    def copies(self) -> dict[str, float]:
+        out = {}
+        for name, parts in self.windows.items():
+            keys = np.concatenate(parts) if parts else np.zeros(0, np.uint64)
+            out[name] = float(np.isin(keys, self.train_copies).mean()) if len(keys) else 0.0
         return out
 
 

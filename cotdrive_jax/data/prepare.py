@@ -121,6 +121,7 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             "split_rule": plan.rule,
             "split_plan": plan.describe(),
             "leakage": leakage.result(),
+            "copies": leakage.copies(),
             "duplicates": dropped,
             "frame_rate": table.frame_rate,
             "num_rows": len(table),
@@ -267,8 +268,11 @@ def summary(meta: dict, out) -> None:
         print(f"  duplicates: {len(dup)} recordings dropped as copies of others "
               f"({sum(d['rows'] for d in dup)} rows)")
     leak = meta.get("leakage") or {}
+    copies = meta.get("copies") or {}
     print(f"  split: {meta.get('split_rule')}; leakage (val/test future points among "
-          f"train inputs): " + ", ".join(f"{k} {v:.2%}" for k, v in leak.items()))
+          f"train inputs): " + ", ".join(f"{k} {v:.2%}" for k, v in leak.items())
+          + "; copies of train windows: " + ", ".join(f"{k} {v:.2%}"
+                                                      for k, v in copies.items()))
     print(f"  {'':6}{'lat keep/left/right':>24}{'lon keep/decel/accel':>24}")
     for s in SPLITS:
         cells = []
