@@ -87,8 +87,9 @@ def main(argv=None) -> None:
         else:
             notes.append(f"{us101} absent: the real US-101 rows are skipped")
         simulate.run_highway(tmp / "sumo_highway", args.minutes, 0, 3)
-        rows.append(_row(f"SUMO highway, {args.minutes:g} min (highD files)", "highd",
-                         "highway", tmp / "sumo_highway", tmp / "w_highway"))
+        rows.append(_row(f"SUMO highway, both carriageways, {args.minutes:g} min "
+                         "(highD files)", "highd", "highway", tmp / "sumo_highway",
+                         tmp / "w_highway"))
         simulate.run_urban(tmp / "sumo_urban", args.minutes, 0)
         rows.append(_row(f"SUMO urban, {args.minutes:g} min (ApolloScape files)",
                          "apolloscape", "urban", tmp / "sumo_urban", tmp / "w_urban"))
