@@ -6,6 +6,11 @@
     WORKDIR/best/<step>/          params (+ other model variables) of the best validation
                                   step, and meta (its val metrics)
 
+Several processes (jax.distributed): every process calls save and restore (orbax syncs
+them and writes the replicated state from process 0; WORKDIR must be storage they all
+share), and each writes its own data/process_<i>-of-<n>.json; a checkpoint restores
+only with the process count that wrote it.
+
 Saves are synchronous (the train state is donated to the next step, and the state is
 small) and atomic: orbax writes a temporary folder and renames it when complete, so a
 run killed mid-save resumes from the previous checkpoint.
@@ -63,9 +68,24 @@ class RunCheckpoints:
         args = {"state": ocp.args.StandardRestore(abstract_state),
                 "meta": ocp.args.JsonRestore()}
         if iterator is not None:
+            self._check_processes(step)
             args["data"] = grain.checkpoint.CheckpointRestore(item=iterator)
         out = self.latest.restore(step, args=ocp.args.Composite(**args))
         return out["state"], dict(out["meta"])
+
+    def _check_processes(self, step: int) -> None:
+        """The data iterator's state is per process: resume with the process count that
+        wrote it (ValueError otherwise, before orbax's less telling error)."""
+        data = self.workdir / "checkpoints" / str(step) / "data"
+        i, n = jax.process_index(), jax.process_count()
+        if not data.is_dir() or (data / f"process_{i}-of-{n}.json").is_file():
+            return
+        written = sorted(p.name for p in data.glob("process_*-of-*.json"))
+        counts = sorted({p.split("-of-")[1].removesuffix(".json") for p in written})
+        raise ValueError(f"checkpoint {data.parent} was written by {' or '.join(counts)} "
+                         f"process(es) ({', '.join(written)}); this run has {n}: resume "
+                         f"with the same process count (the data iterator's position is "
+                         f"per process), or train in a new WORKDIR")
 
     # ---------------------------------------------------------------- best (evaluation)
     def save_best(self, step: int, params: Any, meta: dict) -> None:

@@ -33,6 +33,25 @@ Resume: rerunning the same command on the same WORKDIR restores the newest check
 uninterrupted run's (the step's rng is fold_in(seed, step), nothing else is random).
 A non-finite loss or gradient norm stops the run (NonFiniteLoss, naming the step) before
 anything of that step is saved, so the newest checkpoint is the last good one.
+
+Several processes (`jax.distributed`): start the same command once per process with the
+cluster variables sharding.py reads (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and
+JAX_PROCESS_ID, or those of SLURM, Open MPI, a TPU slice; launch/ has a SLURM and a
+Kubernetes JobSet template). Every process reads the same config, data and WORKDIR
+(shared storage). The mesh spans every device of every process; train.batch_size is the
+global batch and each process loads its batch_size / process_count rows per step from its
+own shard of the training windows (pipeline.py: process k of K takes elements k, k+K, ...
+of the one seeded order, so together they see exactly the windows one process would, in
+the same steps). Validation: every process reads the whole val split and contributes a
+contiguous block of each batch; the predictions are gathered to every process, so every
+process computes the same metrics and the same "best" decision (process 0's is broadcast
+to be sure). Checkpoints: every process calls orbax's save and restore (orbax writes the
+replicated state once, from process 0); the grain iterator's position is per process
+(checkpoints/<step>/data/process_<i>-of-<n>.json), so a run resumes with the same process
+count. Process 0 alone writes config.json, metrics.jsonl, tb/, summary.json, the progress
+bar and INFO logs; the others log warnings and errors only. The losses equal a single
+process's on the same global batch up to float summation order (tests/test_distributed.py:
+2 CPU processes over gloo against 1 process with 2 devices).
 """
 
 from __future__ import annotations
@@ -42,6 +61,7 @@ import importlib.util
 import json
 import logging
 import math
+import os
 import shutil
 import sys
 import time
@@ -274,8 +294,6 @@ class MetricsLog:
     def write(self, row: dict) -> None:
         if not self.enabled:
             return
-        import os
-
         with open(self.path, "a") as f:
             f.write(json.dumps(row, sort_keys=True, default=_num) + "\n")
             f.flush()
@@ -310,7 +328,7 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     sharding_lib.maybe_initialize_distributed()
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    lead = jax.process_index() == 0
+    lead = sharding_lib.is_lead()
     folders = data_folders(config)
     task = forecast_inputs.task_of(folders["windows"])
     train_arrays = forecast_inputs.forecast_arrays(
@@ -322,6 +340,10 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     tc = config.train
 
     ndev = int(tc.get("devices", 0))
+    if ndev and jax.process_count() > 1 and ndev != jax.device_count():
+        raise ValueError(f"train.devices={ndev} picks the first devices of one process; with "
+                         f"{jax.process_count()} processes leave it 0 (all "
+                         f"{jax.device_count()} devices)")
     mesh = sharding_lib.data_mesh(jax.devices()[:ndev] if ndev else None)
     sharding_lib.check_batch_size(tc.batch_size, mesh, "train.batch_size")
     local_bs = sharding_lib.local_batch_size(tc.batch_size)
@@ -345,12 +367,15 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     graphdef, params, rest = split_model(model)
     del model
     tx, schedule = make_optimizer(tc, steps_per_epoch)
-    state = jax.device_put(init_state(params, rest, tx), sharding_lib.replicated(mesh))
+    state = sharding_lib.replicate(init_state(params, rest, tx), mesh)
     num_params = int(sum(x.size for x in jax.tree.leaves(params)))
 
     ckpts = RunCheckpoints(workdir, keep=int(tc.keep))
     meta = {"acc": {}, "acc_steps": 0, "best": None, "best_step": None, "last_val": None}
     start = ckpts.latest_step()
+    # Every process must resume from the same step (WORKDIR on storage they all share).
+    sharding_lib.agree(start, f"the newest checkpoint in {workdir / 'checkpoints'} (null: "
+                       f"none; is WORKDIR on storage every process shares?)")
     if start is not None:
         state, meta = ckpts.restore(start, abstract(state), iterator)
         log.info("resumed from %s at step %d", workdir / "checkpoints", start)
@@ -359,6 +384,7 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
         # run's, and evaluate would score the old parameters.
         log.info("fresh run: removing the previous run's %s", workdir / "best")
         shutil.rmtree(workdir / "best")
+    sharding_lib.sync("train_start")  # nobody touches best/ before it is gone
     step = int(jax.device_get(state["step"]))
     mlog = MetricsLog(workdir, resume_step=start, enabled=lead)
 
@@ -378,12 +404,22 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     t_start = time.perf_counter()
     timed_steps, timed_s = 0, 0.0  # steps after the first of this process (compile excluded)
     val_result = meta.get("last_val")
+    compiled = False
     try:
         while step < total_steps:
             t0 = time.perf_counter()
             host = forecast_inputs.batch_fields(next(iterator))
             batch = sharding_lib.shard_batch(host, mesh)
-            state, metrics = train_step(state, batch, jax.random.fold_in(base_rng, step))
+            rng = jax.random.fold_in(base_rng, step)
+            if not compiled:
+                # Compile first, then wait for every process: the step's collectives
+                # (gloo on CPU) give a peer still compiling only 30 s, and compile times
+                # differ (a busy host; a persistent compilation cache hit on one process
+                # while another compiles: its entries match only the writer's key).
+                train_step.lower(state, batch, rng).compile()
+                sharding_lib.sync("train_step_compiled")
+                compiled = True
+            state, metrics = train_step(state, batch, rng)
             metrics = jax.device_get(metrics)  # blocks: NaN check, CPU rendezvous (module doc)
             step += 1
             bad = [k for k in ("loss", "grad_norm") if not np.isfinite(metrics[k])]
@@ -423,6 +459,9 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
                         forecast_inputs.forecast_arrays(
                             folders["windows"], folders["text"], "val", slug=folders["slug"],
                             text_dim=config.model.text_dim), int(config.eval.val_windows))
+                    if pcount > 1:
+                        _compile_validation(validator, state, val_arrays, mesh)
+                        sharding_lib.sync("val_step_compiled")  # as for the train step
                 out = validator.run(state["params"], state["rest"], val_arrays)
                 val_result = {**out["loss"], **out["model"]}
                 value = val_result.get(best_metric)
@@ -435,6 +474,8 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
                                    f"validation metrics {sorted(val_result)} (the val split "
                                    f"has {len(val_arrays['text_valid'])} windows)")
                 improved = meta["best"] is None or value < meta["best"]
+                # One decision for all: every process must call save_best, or none.
+                improved = bool(sharding_lib.broadcast_json("improved", improved))
                 if improved:
                     meta["best"], meta["best_step"] = float(value), step
                     ckpts.save_best(step, {"params": state["params"], "rest": state["rest"]},
@@ -467,6 +508,19 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     return summary
 
 
+def _compile_validation(validator, state, val_arrays, mesh) -> None:
+    """Compile the validation step before its first run, so that the processes can wait
+    for each other before its collectives (as for the train step). The jit keeps the
+    executable: the run's first call does not compile again. (Reaches into
+    SplitRunner's jitted `_step`; does nothing if it is gone.)"""
+    step = getattr(validator, "_step", None)
+    if not hasattr(step, "lower"):
+        return
+    host, _, _ = next(forecast_inputs.iter_eval_batches(val_arrays, validator.batch_size))
+    batch = sharding_lib.shard_global_batch(forecast_inputs.batch_fields(host), mesh)
+    step.lower(state["params"], state["rest"], batch).compile()
+
+
 # --------------------------------------------------------------------------------- CLI
 def quiet_libraries() -> None:
     """INFO from this package; only warnings from orbax/absl (one line per file write)."""
@@ -477,6 +531,18 @@ def quiet_libraries() -> None:
     cli_logging.setup(force=True)
     for name in ("orbax", "jax._src.xla_bridge"):
         logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def _exit(code: int, several: bool, cause: BaseException) -> None:
+    """Exit with `code`. One process of several exits at once (os._exit): jax's exit hook
+    would wait up to 5 minutes for the others at a shutdown barrier, while they wait for
+    this process in a collective; gone, it makes their collectives fail within a minute."""
+    if not several:
+        raise SystemExit(code) from cause
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main(argv=None) -> None:
@@ -493,11 +559,25 @@ def main(argv=None) -> None:
 
     def run(_):
         quiet_libraries()
+        several = False
         try:
+            several = sharding_lib.maybe_initialize_distributed()
+            if several and not sharding_lib.is_lead():
+                logging.getLogger("cotdrive_jax").setLevel(logging.WARNING)  # process 0 logs
             summary = train_and_evaluate(flags_.config, flags_.workdir)
         except (FileNotFoundError, ValueError, NonFiniteLoss) as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(2 if not isinstance(e, NonFiniteLoss) else 3) from e
+            where = f"process {jax.process_index()} of {jax.process_count()}: " if several else ""
+            print(f"error: {where}{e}", file=sys.stderr)
+            _exit(2 if not isinstance(e, NonFiniteLoss) else 3, several, e)
+        except Exception as e:
+            if not several:
+                raise
+            import traceback
+
+            traceback.print_exc()
+            _exit(1, several, e)
+        if not sharding_lib.is_lead():
+            return
         rate = summary["samples_per_s"]
         print(f"trained {summary['steps']} steps ({summary['epochs']:.2f} epochs) in "
               f"{summary['train_seconds']:.0f} s, "
