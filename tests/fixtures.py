@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cotdrive_jax.data import sumo_scenarios
+
 FT = 0.3048
 
 # ---------------------------------------------------------------------------- highD
@@ -327,3 +329,14 @@ def write_commonroad_2018b(path: str | Path, *, dt: float = 0.1,
 </commonRoad>
 """)
     return p
+
+
+def have_sumo() -> bool:
+    """SUMO's binaries and libsumo are importable (tests that simulate skip otherwise)."""
+    try:
+        sumo_scenarios.find_binary("sumo")
+        sumo_scenarios.find_binary("netconvert")
+        sumo_scenarios.import_libsumo()
+    except sumo_scenarios.SumoNotFoundError:
+        return False
+    return True

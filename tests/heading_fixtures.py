@@ -35,6 +35,7 @@ import pandas as pd
 
 from cotdrive_jax.data import labels as L
 from cotdrive_jax.data.tracks import AgentType, wrap_angle
+from tests.fixtures import have_sumo  # noqa: F401 (the tests call H.have_sumo)
 
 RATE_HZ = 2.0
 SLOW_MPS = 2.0  # the column is random below this speed
@@ -47,18 +48,6 @@ SYNTH_X0 = 1000.0  # hand-made agents live east of here (the SUMO map is +-150 m
 APOLLO_TYPE = {int(AgentType.CAR): 1, int(AgentType.TRUCK): 2, int(AgentType.BUS): 2,
                int(AgentType.PEDESTRIAN): 3, int(AgentType.BICYCLE): 4,
                int(AgentType.MOTORCYCLE): 4, int(AgentType.UNKNOWN): 5}
-
-
-def have_sumo() -> bool:
-    from cotdrive_jax.data import sumo_scenarios as sc
-
-    try:
-        sc.find_binary("sumo")
-        sc.find_binary("netconvert")
-        sc.import_libsumo()
-    except sc.SumoNotFoundError:
-        return False
-    return True
 
 
 @functools.lru_cache(maxsize=2)

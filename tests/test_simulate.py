@@ -15,6 +15,7 @@ from cotdrive_jax.data import writers as W
 from cotdrive_jax.data.readers.apolloscape import read_apolloscape
 from cotdrive_jax.data.readers.highd import read_highd
 from cotdrive_jax.data.tracks import AgentType, TrackTable
+from tests.fixtures import have_sumo
 
 # highD v1.0 column names, written out here independently of writers.py.
 HIGHD_TRACKS = (
@@ -35,17 +36,7 @@ HIGHD_RECORDING_META = (
 ).split(",")
 
 
-def _have_sumo() -> bool:
-    try:
-        sc.find_binary("sumo")
-        sc.find_binary("netconvert")
-        sc.import_libsumo()
-    except sc.SumoNotFoundError:
-        return False
-    return True
-
-
-needs_sumo = pytest.mark.skipif(not _have_sumo(), reason="SUMO not installed "
+needs_sumo = pytest.mark.skipif(not have_sumo(), reason="SUMO not installed "
                                 "(pip install eclipse-sumo libsumo)")
 
 
@@ -324,7 +315,7 @@ def test_urban_traffic_keeps_flowing_and_turning(seed):
 
 def test_urban_network_lane_use(tmp_path):
     """Dedicated left-turn lane, straight/right lanes, no left turn from the bike lane."""
-    if not _have_sumo():
+    if not have_sumo():
         pytest.skip("SUMO not installed")
     import xml.etree.ElementTree as ET
 
