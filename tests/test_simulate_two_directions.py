@@ -184,14 +184,18 @@ def test_lane_changes_to_the_drivers_left_move_left_on_both_carriageways(scene):
 # --------------------------------------------------------------------------- windows
 
 
+def _directions(table, w):
+    """{agent id: carriageway} of the scene, and the carriageway of each window's target."""
+    direction = dict(zip(table["agent"].tolist(), table["direction"].tolist(), strict=True))
+    return direction, np.array([direction[int(a)] for a in w["agent_id"]])
+
+
 @needs_sumo
 @pytest.mark.slow
 @pytest.mark.parametrize("source", ["got", "sim"])
 def test_window_labels_agree_with_geometry_in_both_directions(scene, windows, source):
     w = windows[source]
-    table = scene[source]
-    direction = dict(zip(table["agent"].tolist(), table["direction"].tolist(), strict=True))
-    wd = np.array([direction[int(a)] for a in w["agent_id"]])
+    _, wd = _directions(scene[source], w)
     lat = np.array(LATERAL)[w["lat"]]
     step = 12  # 2.6 s ahead, inside the +-4 s label span
     full = w["fut_valid"][:, step]
@@ -214,9 +218,7 @@ def test_window_labels_agree_with_geometry_in_both_directions(scene, windows, so
 @pytest.mark.parametrize("source", ["got", "sim"])
 def test_no_window_has_a_neighbour_from_the_other_carriageway(scene, windows, source):
     w = windows[source]
-    table = scene[source]
-    direction = dict(zip(table["agent"].tolist(), table["direction"].tolist(), strict=True))
-    wd = np.array([direction[int(a)] for a in w["agent_id"]])
+    direction, wd = _directions(scene[source], w)
     nb = w["neighbour_id"]
     has = nb >= 0
     nd = np.array([direction.get(int(a), 0) for a in nb.ravel()]).reshape(nb.shape)

@@ -41,8 +41,9 @@ import numpy as np
 
 from cotdrive_jax.data import store
 from cotdrive_jax.data.labels import HALF_LANE_M, KEEP, path_extent
-from cotdrive_jax.data.splits import splitmix64
+from cotdrive_jax.data.splits import hash_ints
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, TaskSpec
+from cotdrive_jax.data.windows import split_windows
 from cotdrive_jax.io_utils import write_json
 
 POSITION_GRID_M = 0.05  # world positions are keyed on this grid (metres; float32
@@ -53,20 +54,13 @@ MOVING_MPS = 2.0  # "moving" for the history-behind check (m/s at t0)
 
 def point_keys(recording: np.ndarray, agent: np.ndarray, step: np.ndarray) -> np.ndarray:
     """uint64 key of (recording, agent id, task step)."""
-    h = splitmix64(np.asarray(recording, np.int64).astype(np.uint64))
-    for part in (agent, step):
-        h = splitmix64(h ^ np.asarray(part, np.int64).astype(np.uint64))
-    return h
+    return hash_ints(recording, agent, step)
 
 
 def content_keys(agent: np.ndarray, step: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """uint64 key of (agent id, task step, world position on the grid), any recording."""
-    gx = np.round(xy[..., 0] / POSITION_GRID_M).astype(np.int64)
-    gy = np.round(xy[..., 1] / POSITION_GRID_M).astype(np.int64)
-    h = splitmix64(np.asarray(agent, np.int64).astype(np.uint64))
-    for part in (step, gx, gy):
-        h = splitmix64(h ^ np.asarray(part, np.int64).astype(np.uint64))
-    return h
+    return hash_ints(agent, step, np.round(xy[..., 0] / POSITION_GRID_M),
+                     np.round(xy[..., 1] / POSITION_GRID_M))
 
 
 def _t0_step(windows: dict, rate_hz: float) -> np.ndarray:
@@ -103,7 +97,8 @@ def copy_keys(windows: dict, task: TaskSpec) -> np.ndarray:
 
 
 class LeakageCheck:
-    """Streaming: add windows of any split (a `split` field). `result()` gives the
+    """Streaming: `add` windows of any split (a `split` field), or `add_parts` the
+    {split name: windows} that `windows.split_windows` made of them. `result()` gives the
     fraction of distinct val / test future points that are train input points;
     `copies()` the fraction of val / test windows that are exact copies of a train
     window (by content, across recordings). Memory: 8 bytes per distinct train input
@@ -117,12 +112,14 @@ class LeakageCheck:
         self.windows = {name: [] for name in SPLITS[1:]}
 
     def add(self, windows: dict) -> None:
-        split = windows["split"]
-        train = {k: v[split == 0] for k, v in windows.items()}
+        self.add_parts(split_windows(windows))
+
+    def add_parts(self, parts: dict[str, dict]) -> None:
+        train = parts["train"]
         self.train = np.union1d(self.train, input_keys(train, self.task))
         self.train_copies = np.union1d(self.train_copies, copy_keys(train, self.task))
-        for i, name in enumerate(SPLITS[1:], start=1):
-            part = {k: v[split == i] for k, v in windows.items()}
+        for name in SPLITS[1:]:
+            part = parts[name]
             if len(part["lat"]):
                 fk = future_keys(part, self.task)[part["fut_valid"]]
                 self.future[name] = np.union1d(self.future[name], fk)

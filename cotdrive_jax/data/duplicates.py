@@ -20,7 +20,7 @@ import logging
 
 import numpy as np
 
-from cotdrive_jax.data.splits import splitmix64
+from cotdrive_jax.data.splits import hash_ints
 from cotdrive_jax.data.tracks import TrackTable
 
 log = logging.getLogger(__name__)
@@ -34,10 +34,7 @@ SAMPLE_FROM = 200_000  # ... for recordings with more rows than this
 def content_keys(agent: np.ndarray, x: np.ndarray, y: np.ndarray, *,
                  sample: bool) -> np.ndarray:
     """Distinct uint64 keys of (agent, x, y on the grid); every SAMPLE-th by hash."""
-    h = splitmix64(np.asarray(agent, np.int64).astype(np.uint64))
-    for v in (x, y):
-        g = np.round(np.asarray(v, np.float64) / GRID_M).astype(np.int64)
-        h = splitmix64(h ^ g.astype(np.uint64))
+    h = hash_ints(agent, *(np.round(np.asarray(v, np.float64) / GRID_M) for v in (x, y)))
     if sample:
         h = h[h % np.uint64(SAMPLE) == 0]
     return np.unique(h)

@@ -54,9 +54,29 @@ class FeatureColumn:
     def __len__(self) -> int:
         return self.n
 
+    def _positions(self, index) -> np.ndarray:
+        """Window positions of an int, slice or integer array (numpy's rules for negative
+        and out-of-range indices), without building an index of all N windows."""
+        if isinstance(index, tuple):  # src[i, ...] from ArraySource.__getitem__
+            rest = index[1:]
+            if any(r is not Ellipsis and r != slice(None) for r in rest):
+                raise IndexError(f"FeatureColumn takes one index, got {index!r}")
+            index = index[0]
+        if isinstance(index, slice):
+            return np.arange(*index.indices(self.n))
+        idx = np.asarray(index)
+        if idx.dtype == bool:
+            if idx.shape != (self.n,):
+                raise IndexError(f"boolean index of shape {idx.shape} for {self.n} windows")
+            return np.flatnonzero(idx)
+        idx = idx.astype(np.int64)
+        if ((idx < -self.n) | (idx >= self.n)).any():
+            raise IndexError(f"window index out of range for {self.n} windows")
+        return np.where(idx < 0, idx + self.n, idx)
+
     def __getitem__(self, index) -> np.ndarray:
-        idx = np.arange(self.n)[index]
-        scalar = np.ndim(idx) == 0
+        idx = self._positions(index)
+        scalar = idx.ndim == 0
         idx = np.atleast_1d(idx)
         out = np.zeros((len(idx), self.shape[1]), np.float32)
         inside = idx < len(self.table)

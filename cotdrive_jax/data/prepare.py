@@ -104,8 +104,9 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
         leakage = LeakageCheck(spec)
         for part in _recording_groups(table, spec, chunk_rows):
             windows = make_windows(part, spec, seed=seed, fractions=fractions, plan=plan)
-            leakage.add(windows)
-            writer.add(windows)
+            parts = split_windows(windows)  # one copy per split, shared by both
+            leakage.add_parts(parts)
+            writer.add_parts(parts)
         writer.close()
         t_windows = time.perf_counter() - t0 - t_read
         if writer.total == 0:
@@ -183,11 +184,12 @@ class _WindowWriter:
                               "lon": dict.fromkeys(LONGITUDINAL, 0)} for name in SPLITS}
         self.total, self.agents = 0, 0.0
 
-    def add(self, windows: dict[str, np.ndarray]) -> None:
-        self.total += len(windows["lat"])
-        self.agents += float(windows["agent_valid"].sum())
-        for name, part in split_windows(windows).items():
+    def add_parts(self, parts: dict[str, dict[str, np.ndarray]]) -> None:
+        """One chunk's windows as {split name: windows} (windows.split_windows)."""
+        for name, part in parts.items():
             n = len(part["lat"])
+            self.total += n
+            self.agents += float(part["agent_valid"].sum())
             self.counts[name] += n
             for kind, c in label_counts(part).items():
                 for label, v in c.items():

@@ -243,8 +243,15 @@ def splitmix64(x: np.ndarray) -> np.ndarray:
         return z ^ (z >> np.uint64(31))
 
 
+def hash_ints(first, *rest) -> np.ndarray:
+    """uint64 hash of integer columns (broadcast together), SplitMix64 chained over them:
+    the one hash for split order, content keys (duplicates.py) and point keys (audit.py)."""
+    h = splitmix64(np.asarray(first).astype(np.int64).astype(np.uint64))
+    for column in rest:
+        h = splitmix64(h ^ np.asarray(column).astype(np.int64).astype(np.uint64))
+    return h
+
+
 def id_hash(seed: int, recording: np.ndarray, agent: np.ndarray) -> np.ndarray:
     """uint64 hash of (seed, recording, agent), the order splits are cut in."""
-    h = splitmix64(np.full(np.shape(agent), seed & 0xFFFFFFFF, np.uint64))
-    h = splitmix64(h ^ np.asarray(recording).astype(np.int64).astype(np.uint64))
-    return splitmix64(h ^ np.asarray(agent).astype(np.int64).astype(np.uint64))
+    return hash_ints(np.full(np.shape(agent), seed & 0xFFFFFFFF, np.uint64), recording, agent)

@@ -96,25 +96,17 @@ class _RecordLayout:
             entry_len = len(key) + len(value) + len(feature) + len(blist) + raw
             entries.append((_field(1, entry_len) + key + value + feature + blist, raw))
         features_len = sum(len(p) + r for p, r in entries)
-        head = _field(1, features_len)  # Example.features
-        self.prefixes: list[bytes] = []
+        # The record with every field's bytes zero: the constant prefixes in place.
+        parts = [_field(1, features_len)]  # Example.features
         self.offsets: dict[str, int] = {}
-        pos = len(head)
-        self.head = head
+        pos = len(parts[0])
         for k, (prefix, raw) in zip(self.fields, entries, strict=True):
-            self.prefixes.append(prefix)
-            pos += len(prefix)
-            self.offsets[k] = pos
-            pos += raw
-        self.length = pos
-        template = np.zeros(self.length, np.uint8)
-        template[:len(head)] = np.frombuffer(head, np.uint8)
-        for k, prefix in zip(self.fields, self.prefixes, strict=True):
-            start = self.offsets[k] - len(prefix)
-            template[start:self.offsets[k]] = np.frombuffer(prefix, np.uint8)
-        self.template = template
-        self._fixed = template.copy()
-        self._mask = np.ones(self.length, bool)
+            parts += [prefix, bytes(raw)]
+            self.offsets[k] = pos + len(prefix)
+            pos += len(prefix) + raw
+        self.template = np.frombuffer(b"".join(parts), np.uint8)
+        self.length = len(self.template)
+        self._mask = np.ones(self.length, bool)  # True on the constant bytes
         for k in self.fields:
             self._mask[self.offsets[k]:self.offsets[k] + self.sizes[k]] = False
 
@@ -137,7 +129,7 @@ class _RecordLayout:
         if any(len(r) != self.length for r in records):
             return None
         buf = np.frombuffer(b"".join(records), np.uint8).reshape(n, self.length)
-        if n and not (buf[:, self._mask] == self._fixed[self._mask]).all():
+        if n and not (buf[:, self._mask] == self.template[self._mask]).all():
             return None
         return {k: np.ascontiguousarray(buf[:, self.offsets[k]:self.offsets[k] + self.sizes[k]])
                 .view(self.specs[k][1]).reshape(n, *self.specs[k][0]) for k in self.fields}

@@ -66,6 +66,11 @@ def window_span_s(task: TaskSpec) -> float:
     return (task.hist_steps - 1 + task.fut_steps) * task.dt
 
 
+def carriageway(rows: Rows) -> np.ndarray:
+    """Per row, recording * 256 + direction: one key per carriageway of a recording."""
+    return rows["recording"].astype(np.int64) * 256 + rows["direction"].astype(np.int64)
+
+
 def check_travel_direction(rows: Rows, *, min_speed: float = 2.0) -> None:
     """Highway windows take forward = +x: refuse tracks that do not travel +x.
 
@@ -76,8 +81,7 @@ def check_travel_direction(rows: Rows, *, min_speed: float = 2.0) -> None:
     moving = rows["speed"] > min_speed
     if not moving.any():
         return
-    group = rows["recording"].astype(np.int64) * 256 + rows["direction"].astype(np.int64)
-    uniq, inv = np.unique(group[moving], return_inverse=True)
+    uniq, inv = np.unique(carriageway(rows)[moving], return_inverse=True)
     forward = np.bincount(inv, np.cos(rows["heading"][moving]) > 0.5) / np.bincount(inv)
     bad = forward < 0.9
     if bad.any():
@@ -99,8 +103,7 @@ def check_lanes(rows: Rows, task: TaskSpec) -> None:
     if not task.lanes_required or len(rows) == 0:
         return
     known = (rows["lane"] >= 0) & (rows["lane_sign"] != 0)
-    group = rows["recording"].astype(np.int64) * 256 + rows["direction"].astype(np.int64)
-    uniq, inv = np.unique(group, return_inverse=True)
+    uniq, inv = np.unique(carriageway(rows), return_inverse=True)
     without = np.bincount(inv, known) == 0
     if without.any():
         g = uniq[np.argmax(without)]
