@@ -1,6 +1,7 @@
 """The branches a full-size dataset takes, forced at small size.
 
-Many prepare chunks appended to one split's files, many tiny ArrayRecord shards read
+Track tables spilled to disk between prepare's two passes, many prepare chunks appended to
+one split's files, many tiny ArrayRecord shards read
 across their boundaries, chunked iteration, memory-mapped reading (also in a grain
 worker process, which reopens the files by path), feature tables shorter than the split,
 and a TFDS build in a process where TensorFlow cannot be imported.
@@ -38,8 +39,13 @@ def test_many_chunks_and_shards_give_the_windows_of_one_pass(tmp_path):
     one = prepare_mod.prepare(source="ngsim", path=src, task="highway", out=tmp_path / "a",
                               split_by="agent")
     many = prepare_mod.prepare(source="ngsim", path=src, task="highway", out=tmp_path / "b",
-                               split_by="agent", chunk_rows=10, shard_windows=7)
+                               split_by="agent", chunk_rows=10, shard_windows=7,
+                               spill_rows=1)
     assert one["counts"] == many["counts"] and one["labels"] == many["labels"]
+    assert many["spilled_tracks"] and not one["spilled_tracks"]  # tables went to disk
+    for key in ("num_rows", "num_tracks", "split_plan", "leakage", "copies"):
+        assert one[key] == many[key], key
+    assert not (tmp_path / "b" / "_tracks").exists()  # the spill is gone
     shards = sorted((tmp_path / "b" / "tfds").glob("*-train.array_record-*"))
     assert len(shards) == -(-many["counts"]["train"] // 7) >= 5
     for split in ("train", "val", "test"):
@@ -58,6 +64,23 @@ def test_many_chunks_and_shards_give_the_windows_of_one_pass(tmp_path):
             got = tfds_builders.BatchReader(src_t)(idx)
             for k in a:
                 np.testing.assert_array_equal(got[k], a[k][idx], err_msg=k)
+
+
+def test_spilled_tables_find_duplicates_and_plan_as_in_memory(tmp_path):
+    src = _recordings(tmp_path, n=3)
+    # A fourth file repeating the first under another name: a copy to drop.
+    (src / "trajectories-9.txt").write_bytes((src / "trajectories-0.txt").read_bytes())
+    kw = dict(source="ngsim", path=src, task="highway")
+    mem = prepare_mod.prepare(**kw, out=tmp_path / "mem", build_tfds=False)
+    disk = prepare_mod.prepare(**kw, out=tmp_path / "disk", build_tfds=False, spill_rows=1)
+    assert disk["spilled_tracks"] and len(mem["duplicates"]) == 1
+    for key in ("duplicates", "split_plan", "counts", "labels", "num_rows", "num_tracks"):
+        assert mem[key] == disk[key], key
+    for split in ("train", "val", "test"):
+        a, b = store.load_split(tmp_path / "mem", split), store.load_split(tmp_path / "disk",
+                                                                             split)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_the_tfds_build_needs_no_tensorflow(tmp_path):

@@ -40,34 +40,64 @@ def content_keys(agent: np.ndarray, x: np.ndarray, y: np.ndarray, *,
     return np.unique(h)
 
 
+class ContentKeys:
+    """Content keys per recording, gathered one table at a time (prepare reads data
+    larger than memory a file at a time); `find()` compares them. A recording of more
+    than SAMPLE_FROM rows keeps only the sampled keys; once one has, every recording is
+    compared on the sample, as if all had been sampled from the start."""
+
+    def __init__(self):
+        self.keys: dict[int, np.ndarray] = {}
+        self.rows: dict[int, int] = {}
+        self.sampled = False
+
+    def add(self, table: TrackTable) -> None:
+        rec = table["recording"]
+        if len(rec) == 0:
+            return
+        starts = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1]])
+        if len(np.unique(rec[starts])) != len(starts):  # not grouped by recording
+            table = table.sorted()
+            rec = table["recording"]
+            starts = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1]])
+        ends = np.r_[starts[1:], len(rec)]
+        for s, e in zip(starts, ends, strict=True):
+            r = int(rec[s])
+            if r in self.keys:
+                raise ValueError(f"recording {r} appears in two tables")
+            big = e - s > SAMPLE_FROM
+            self.sampled |= big
+            self.keys[r] = content_keys(table["agent"][s:e], table["x"][s:e],
+                                        table["y"][s:e], sample=big)
+            self.rows[r] = int(e - s)
+
+    def find(self) -> list[dict]:
+        """[{"dropped": rec, "copy_of": rec, "contained": share}] for each copy found."""
+        keys = self.keys
+        if self.sampled:
+            keys = {r: k[k % np.uint64(SAMPLE) == 0] for r, k in keys.items()}
+        order = sorted(keys, key=lambda r: (-self.rows[r], r))
+        kept: list[int] = []
+        out = []
+        for r in order:
+            best, share = None, 0.0
+            for k in kept:
+                if len(keys[r]):
+                    c = float(np.isin(keys[r], keys[k], assume_unique=True).mean())
+                    if c > share:
+                        best, share = k, c
+            if best is not None and share >= CONTAINED:
+                out.append({"dropped": r, "copy_of": best, "contained": round(share, 4)})
+            else:
+                kept.append(r)
+        return sorted(out, key=lambda d: d["dropped"])
+
+
 def find_duplicates(table: TrackTable) -> list[dict]:
     """[{"dropped": rec, "copy_of": rec, "contained": share}] for each copy found."""
-    rec = table["recording"]
-    if len(rec) == 0:
-        return []
-    starts = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1]])
-    ends = np.r_[starts[1:], len(rec)]
-    spans = {int(rec[s]): (s, e) for s, e in zip(starts, ends, strict=True)}
-    if len(spans) != len(starts):  # not grouped by recording: sort first
-        return find_duplicates(table.sorted())
-    sample = any(e - s > SAMPLE_FROM for s, e in spans.values())
-    keys = {r: content_keys(table["agent"][s:e], table["x"][s:e], table["y"][s:e],
-                            sample=sample) for r, (s, e) in spans.items()}
-    order = sorted(keys, key=lambda r: (-(spans[r][1] - spans[r][0]), r))
-    kept: list[int] = []
-    out = []
-    for r in order:
-        best, share = None, 0.0
-        for k in kept:
-            if len(keys[r]):
-                c = float(np.isin(keys[r], keys[k], assume_unique=True).mean())
-                if c > share:
-                    best, share = k, c
-        if best is not None and share >= CONTAINED:
-            out.append({"dropped": r, "copy_of": best, "contained": round(share, 4)})
-        else:
-            kept.append(r)
-    return sorted(out, key=lambda d: d["dropped"])
+    keys = ContentKeys()
+    keys.add(table)
+    return keys.find()
 
 
 def drop_recordings(table: TrackTable, recordings) -> TrackTable:
@@ -77,13 +107,11 @@ def drop_recordings(table: TrackTable, recordings) -> TrackTable:
     return table.take(~np.isin(table["recording"], np.asarray(list(recordings))))
 
 
-def describe(table: TrackTable, found: list[dict]) -> list[dict]:
-    """`found` with recording names and row counts, for meta.json and the log."""
-    names = table.meta.get("recording_names") or {}
-    rec = table["recording"]
-
+def describe(names: dict, rows: dict, found: list[dict]) -> list[dict]:
+    """`found` with recording names (a reader's `meta["recording_names"]`) and row
+    counts ({recording: rows}), for meta.json and the log."""
     def name(r):
         return str(names.get(r, names.get(str(r), r)))
     return [{"dropped": name(d["dropped"]), "copy_of": name(d["copy_of"]),
-             "contained": d["contained"], "rows": int((rec == d["dropped"]).sum())}
+             "contained": d["contained"], "rows": int(rows.get(d["dropped"], 0))}
             for d in found]

@@ -24,8 +24,10 @@ import numpy as np
 from cotdrive_jax import __version__, cli_logging
 from cotdrive_jax.data import duplicates, store
 from cotdrive_jax.data.audit import LeakageCheck
-from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, plan_splits
+from cotdrive_jax.data.readers import iter_source, merge_meta, merge_tables
+from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, RecordingStats, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task, window_schema
+from cotdrive_jax.data.track_spill import MEMORY_ROWS, TrackSpill
 from cotdrive_jax.data.tracks import TrackError, TrackTable
 from cotdrive_jax.data.windows import label_counts, make_windows, split_windows, window_span_s
 from cotdrive_jax.io_utils import atomic_dir
@@ -38,7 +40,8 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             fractions=DEFAULT_FRACTIONS, reader_options: dict | None = None,
             task_overrides: dict | None = None, force: bool = False,
             split_by: str = "auto", keep_duplicates: bool = False,
-            chunk_rows: int = 250_000, shard_windows: int | None = None) -> dict:
+            chunk_rows: int = 250_000, shard_windows: int | None = None,
+            spill_rows: int = MEMORY_ROWS) -> dict:
     """Run the whole preparation; returns the meta dict written to DIR/meta.json.
 
     Recordings that repeat another's trajectories are dropped (duplicates.py) unless
@@ -47,11 +50,12 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
     train inputs, audit.py) is recorded in meta.json. Windows are cut a group of
     recordings at a time (about `chunk_rows` rows at the task rate per group) and
     appended to each split's per-field files (store.py), so memory stays bounded (a
-    window is ~4 KB: full highD is tens of GB of windows). The TFDS copy is written in
+    window is ~4 KB: full highD is tens of GB of windows). The input is read once, a
+    file at a time; the tables wait for the second pass in memory up to `spill_rows`
+    rows and on disk past that (track_spill.py), so memory does not grow with the
+    number of files. The TFDS copy is written in
     ArrayRecord shards of `shard_windows` windows (default tfds_builders.SHARD_WINDOWS).
     """
-    from cotdrive_jax.data.readers import read_source
-
     out = Path(out).resolve()
     src = Path(path).resolve()
     if out == src or out in src.parents:
@@ -79,35 +83,53 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             return old
 
     t0 = time.perf_counter()
-    table = read_source(source, path, skip_bad_tracks=skip_bad_tracks,
-                        **(reader_options or {}))
-    t_read = time.perf_counter() - t0
-    found = [] if keep_duplicates else duplicates.find_duplicates(table)
-    dropped = duplicates.describe(table, found)
-    if found:
-        table = duplicates.drop_recordings(table, [d["dropped"] for d in found])
-        log.warning("dropped %d recordings that repeat another's trajectories (%d rows; "
-                    "--keep-duplicates keeps them): %s", len(found),
-                    sum(d["rows"] for d in dropped),
-                    ", ".join(f"{d['dropped']} = {d['copy_of']}" for d in dropped[:5])
-                    + (", ..." if len(dropped) > 5 else ""))
-    frames = table.meta.get("frame") or {}
-    if not spec.highway and "road" in frames.values():
-        log.warning("%s: the tracks are in a road frame (a highway lanelet network); the "
-                    "%s task's lateral labels are turns (heading change > %g deg) and do "
-                    "not see lane changes: the highway task labels those", path, task,
-                    spec.turn_deg)
-    plan = plan_splits(table, seed=seed, fractions=fractions, split_by=split_by,
-                       span_s=window_span_s(spec))
     with atomic_dir(out) as tmp:
+        # Pass 1, a file at a time: what needs the whole dataset (the split plan, the
+        # duplicates); the tables stay for pass 2 in a spill that goes to disk past
+        # spill_rows rows, so memory holds about one file, not the dataset.
+        spill = TrackSpill(tmp / "_tracks", memory_rows=spill_rows)
+        stats, keys = RecordingStats(), duplicates.ContentKeys()
+        metas, tracks = [], {}
+        for t in iter_source(source, path, skip_bad_tracks=skip_bad_tracks,
+                             **(reader_options or {})):
+            t = t.sorted()
+            stats.add(t)
+            if not keep_duplicates:
+                keys.add(t)
+            tracks.update(_tracks_per_recording(t))
+            metas.append(t.meta)
+            spill.add(t)
+        meta_in = metas[0] if len(metas) == 1 else merge_meta(metas, src)
+        t_read = time.perf_counter() - t0
+        found = keys.find()
+        dropped = duplicates.describe(meta_in.get("recording_names") or {}, stats.rows,
+                                      found)
+        drop = [d["dropped"] for d in found]
+        if found:
+            log.warning("dropped %d recordings that repeat another's trajectories (%d "
+                        "rows; --keep-duplicates keeps them): %s", len(found),
+                        sum(d["rows"] for d in dropped),
+                        ", ".join(f"{d['dropped']} = {d['copy_of']}" for d in dropped[:5])
+                        + (", ..." if len(dropped) > 5 else ""))
+            stats.drop(drop)
+        frames = meta_in.get("frame") or {}
+        if not spec.highway and "road" in frames.values():
+            log.warning("%s: the tracks are in a road frame (a highway lanelet network); "
+                        "the %s task's lateral labels are turns (heading change > %g deg) "
+                        "and do not see lane changes: the highway task labels those", path,
+                        task, spec.turn_deg)
+        plan = plan_splits(stats, seed=seed, fractions=fractions, split_by=split_by,
+                           span_s=window_span_s(spec))
+        # Pass 2: windows of about chunk_rows task-rate rows at a time.
         writer = _WindowWriter(tmp, spec)
         leakage = LeakageCheck(spec)
-        for part in _recording_groups(table, spec, chunk_rows):
+        for part in _chunks(spill, spec, chunk_rows, drop, src):
             windows = make_windows(part, spec, seed=seed, fractions=fractions, plan=plan)
             parts = split_windows(windows)  # one copy per split, shared by both
             leakage.add_parts(parts)
             writer.add_parts(parts)
         writer.close()
+        spill.close()
         t_windows = time.perf_counter() - t0 - t_read
         if writer.total == 0:
             raise ValueError(f"{path}: no windows for task {task!r} (tracks shorter than "
@@ -124,16 +146,17 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             "leakage": leakage.result(),
             "copies": leakage.copies(),
             "duplicates": dropped,
-            "frame_rate": table.frame_rate,
-            "num_rows": len(table),
-            "num_tracks": table.num_tracks(),
-            "skipped_tracks": table.meta.get("skipped_tracks", 0),
+            "frame_rate": float(meta_in["frame_rate"]),
+            "num_rows": int(sum(stats.rows.values())),
+            "num_tracks": int(sum(n for r, n in tracks.items() if r in stats.rows)),
+            "skipped_tracks": meta_in.get("skipped_tracks", 0),
             "lane_markings": {str(k): v for k, v in
-                              table.meta.get("lane_markings", {}).items()},
+                              meta_in.get("lane_markings", {}).items()},
             "counts": writer.counts,
             "labels": writer.labels,
             "agents_per_window": writer.agents / writer.total,
             "seconds": {"read": round(t_read, 3), "windows": round(t_windows, 3)},
+            "spilled_tracks": spill.spilled,
             "version": __version__,
         }
         if build_tfds:
@@ -153,6 +176,40 @@ def input_fingerprint(path: str | Path) -> list:
     folder = path if path.is_dir() else path.parent
     files = sorted(p for p in folder.iterdir() if p.is_file())
     return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files if p.exists()]
+
+
+def _tracks_per_recording(table: TrackTable) -> dict[int, int]:
+    """{recording: number of tracks} of a table sorted by (recording, agent, frame)."""
+    rec, agent = table["recording"], table["agent"]
+    if not len(rec):
+        return {}
+    first = np.r_[True, (rec[1:] != rec[:-1]) | (agent[1:] != agent[:-1])]
+    r, n = np.unique(rec[first], return_counts=True)
+    return {int(a): int(b) for a, b in zip(r, n, strict=True)}
+
+
+def _chunks(spill: TrackSpill, spec, chunk_rows: int, drop: list, path: Path):
+    """The spill's tables, `drop` recordings left out, regrouped into whole recordings
+    of about `chunk_rows` task-rate rows per chunk."""
+    per_task_row = None
+    held, rows = [], 0.0
+    for table in spill:
+        if drop:
+            table = duplicates.drop_recordings(table, drop)
+        per_task_row = max(table.frame_rate / spec.rate_hz, 1.0)
+        for part in _recording_groups(table, spec, chunk_rows):
+            n = len(part) / per_task_row
+            if held and rows + n > chunk_rows:
+                yield _merged(held, path)
+                held, rows = [], 0.0
+            held.append(part)
+            rows += n
+    if held:
+        yield _merged(held, path)
+
+
+def _merged(tables: list[TrackTable], path: Path) -> TrackTable:
+    return tables[0] if len(tables) == 1 else merge_tables(tables, path)
 
 
 def _recording_groups(table: TrackTable, spec, chunk_rows: int):

@@ -51,6 +51,48 @@ def _check_fractions(fractions) -> tuple[float, float, float]:
     return tuple(float(f) for f in fractions)
 
 
+@dataclasses.dataclass
+class RecordingStats:
+    """What a split plan needs of a dataset: per recording its rows and first and last
+    time (s), whether every row carries a published split, and the reader's group names.
+    `add` takes one table at a time, so a dataset larger than memory is planned in one
+    pass (prepare); `of_table` is the same for a table in memory."""
+
+    rows: dict = dataclasses.field(default_factory=dict)  # recording -> rows
+    t_range: dict = dataclasses.field(default_factory=dict)  # recording -> (t min, t max)
+    published: bool = True  # every row so far has a split of its own
+    groups_meta: dict = dataclasses.field(default_factory=dict)  # reader's group names
+
+    @classmethod
+    def of_table(cls, table) -> RecordingStats:
+        out = cls()
+        out.add(table)
+        return out
+
+    def add(self, table) -> None:
+        rec, t = table["recording"], table["t"]
+        self.published = self.published and bool((table["split"] >= 0).all())
+        self.groups_meta.update(table.meta.get("recording_groups") or {})
+        if not len(rec):
+            return
+        order = np.argsort(rec, kind="stable")
+        r_sorted = rec[order]
+        starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
+        t_min = np.minimum.reduceat(t[order], starts)
+        t_max = np.maximum.reduceat(t[order], starts)
+        counts = np.diff(np.r_[starts, len(rec)])
+        for r, n, lo, hi in zip(r_sorted[starts], counts, t_min, t_max, strict=True):
+            r = int(r)
+            old_lo, old_hi = self.t_range.get(r, (float(lo), float(hi)))
+            self.rows[r] = self.rows.get(r, 0) + int(n)
+            self.t_range[r] = (min(old_lo, float(lo)), max(old_hi, float(hi)))
+
+    def drop(self, recordings) -> None:
+        for r in recordings:
+            self.rows.pop(int(r), None)
+            self.t_range.pop(int(r), None)
+
+
 @dataclasses.dataclass(frozen=True)
 class SplitPlan:
     """One dataset's split rule and what it decided (see the module docstring)."""
@@ -107,22 +149,24 @@ def _block(t: np.ndarray, start: float, length: float, n: int) -> np.ndarray:
 def plan_splits(table, *, seed: int, fractions=DEFAULT_FRACTIONS, split_by: str = "auto",
                 span_s: float, block_s: float | None = None,
                 min_groups: int = MIN_GROUPS) -> SplitPlan:
-    """The split rule for a whole track table (see the module docstring).
+    """The split rule for a whole dataset (see the module docstring): `table` is its
+    TrackTable or, for data read a file at a time, its `RecordingStats`.
 
     span_s: a window's footprint in seconds (history + future), for the time blocks.
     """
     fractions = _check_fractions(fractions)
     if split_by not in RULES:
         raise ValueError(f"split_by must be one of {RULES}, got {split_by!r}")
-    published = len(table["split"]) > 0 and bool((table["split"] >= 0).all())
+    stats = table if isinstance(table, RecordingStats) else RecordingStats.of_table(table)
+    published = bool(stats.rows) and stats.published
     if split_by == "published" and not published:
         raise ValueError("split_by='published': the source has no split of its own for "
                          "every row")
     if split_by in ("auto", "published") and published:
         return SplitPlan("published", seed, fractions)
-    rec = np.unique(table["recording"])
-    names = table.meta.get("recording_groups") or {}
-    groups = {int(r): str(names.get(int(r), names.get(str(int(r)), int(r)))) for r in rec}
+    rec = sorted(stats.rows)
+    names = stats.groups_meta
+    groups = {r: str(names.get(r, names.get(str(r), r))) for r in rec}
     rule = split_by
     if rule == "auto":
         rule = "group" if len(set(groups.values())) >= min_groups else "time"
@@ -130,17 +174,16 @@ def plan_splits(table, *, seed: int, fractions=DEFAULT_FRACTIONS, split_by: str 
         return SplitPlan("agent", seed, fractions)
     if rule == "group":
         return SplitPlan("group", seed, fractions, groups,
-                         _deal_groups(table, groups, seed, fractions))
+                         _deal_groups(stats.rows, groups, seed, fractions))
     # Blocks of every recording in (recording, time) order, dealt out together, so a
     # set of short recordings (one block each) is split recording by recording.
     layout = []
-    t, r_all = table["t"], table["recording"]
     for r in rec:
-        tr = t[r_all == r]
-        start, duration = float(tr.min()), float(tr.max() - tr.min())
+        t_min, t_max = stats.t_range[r]
+        start, duration = float(t_min), float(t_max - t_min)
         length = block_s or max(MIN_BLOCK_SPANS * span_s, duration / TARGET_BLOCKS)
         length = max(length, span_s)  # a window spans at most two blocks
-        layout.append((int(r), start, length, int(duration // length) + 1))
+        layout.append((r, start, length, int(duration // length) + 1))
     dealt = _deal_blocks(sum(n for *_, n in layout), seed, fractions)
     blocks, k = {}, 0
     for r, start, length, n in layout:
@@ -177,12 +220,11 @@ def _deal_blocks(n: int, seed: int, fractions) -> list[int]:
     return out
 
 
-def _deal_groups(table, groups: dict, seed: int, fractions) -> dict[str, int]:
+def _deal_groups(rows: dict, groups: dict, seed: int, fractions) -> dict[str, int]:
     """Each group (in seeded hash order) to the split furthest below its row share."""
-    rec, counts = np.unique(table["recording"], return_counts=True)
     size: dict[str, int] = {}
-    for r, c in zip(rec, counts, strict=True):
-        size[groups[int(r)]] = size.get(groups[int(r)], 0) + int(c)
+    for r, c in sorted(rows.items()):
+        size[groups[r]] = size.get(groups[r], 0) + int(c)
     names = sorted(size)
     rank = id_hash(seed, np.zeros(len(names), np.int64),
                    np.array([_name_hash(g) for g in names], np.uint64).astype(np.int64))

@@ -24,7 +24,7 @@ cslstm_mat). Bad input raises `TrackError` (file, line, column); with
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from cotdrive_jax.data import validate as V
@@ -36,7 +36,8 @@ from cotdrive_jax.data.tracks import TrackError, TrackTable
 
 __all__ = ["READERS", "ReaderSpec", "export_cslstm_mat", "list_source_files",
            "read_apolloscape", "read_commonroad", "read_cslstm_mat", "read_highd",
-           "read_ngsim", "read_source"]
+           "iter_source", "merge_meta", "merge_tables", "read_ngsim",
+           "read_source"]
 
 
 def __getattr__(name: str):
@@ -94,14 +95,16 @@ def list_source_files(kind: str, path: str | Path) -> list[Path]:
     return files
 
 
-def read_source(kind: str, path: str | Path, *, skip_bad_tracks: bool = False,
-                **options) -> TrackTable:
-    """Read a file or a directory of files of one source kind into one TrackTable."""
+def iter_source(kind: str, path: str | Path, *, skip_bad_tracks: bool = False,
+                **options) -> Iterator[TrackTable]:
+    """The tables `read_source` merges, one per file (a whole-directory kind: one), in
+    file order and numbered as `read_source` numbers them: for data larger than memory
+    (prepare reads one file at a time)."""
     spec, path = _spec(kind), Path(path)
     if spec.whole_directory:
-        return spec.read(path, skip_bad_tracks=skip_bad_tracks, **options)
+        yield spec.read(path, skip_bad_tracks=skip_bad_tracks, **options)
+        return
     files = list_source_files(kind, path)
-    tables: list[TrackTable] = []
     next_rec = int(options.pop("recording", 1))
     for f in files:
         if spec.numbered:
@@ -110,34 +113,49 @@ def read_source(kind: str, path: str | Path, *, skip_bad_tracks: bool = False,
             next_rec = max(int(r) for r in recs) + 1
         else:
             t = spec.read(f, skip_bad_tracks=skip_bad_tracks, **options)
-        tables.append(t)
+        yield t
+
+
+def read_source(kind: str, path: str | Path, *, skip_bad_tracks: bool = False,
+                **options) -> TrackTable:
+    """Read a file or a directory of files of one source kind into one TrackTable."""
+    tables = list(iter_source(kind, path, skip_bad_tracks=skip_bad_tracks, **options))
     if len(tables) == 1:
         return tables[0]
-    return _merge(tables, path)
+    return merge_tables(tables, Path(path))
 
 
-def _merge(tables: list[TrackTable], path: Path) -> TrackTable:
-    rates = {t.frame_rate for t in tables}
+def merge_tables(tables: list[TrackTable], path: Path) -> TrackTable:
+    """One table of several files' tables (their meta merged by `merge_meta`)."""
+    meta = merge_meta([t.meta for t in tables], path)
+    out = TrackTable.concat(tables)
+    out.meta = meta
+    return out
+
+
+def merge_meta(metas: list[dict], path: Path) -> dict:
+    """The meta of several files' tables as one: per-recording maps merged, skip reports
+    summed; refuses different frame rates and a recording id in two files."""
+    rates = {float(m["frame_rate"]) for m in metas}
     if len(rates) > 1:
         raise TrackError(f"files at different frame rates {sorted(rates)} Hz; read them "
                          f"separately and resample", path=path)
     files: dict = {}
-    for t in tables:
-        dup = set(files) & set(t.meta.get("files", {}))
+    for m in metas:
+        dup = set(files) & set(m.get("files", {}))
         if dup:
             r = sorted(dup)[0]
             raise TrackError(f"recording id {r} appears in {files[r]} and "
-                             f"{t.meta['files'][r]}", path=path)
-        files.update(t.meta.get("files", {}))
-    out = TrackTable.concat(tables)
-    meta = dict(out.meta)
+                             f"{m['files'][r]}", path=path)
+        files.update(m.get("files", {}))
+    meta = dict(metas[0])
     meta["files"] = files
-    for key in ("recording_names", "recording_groups", "commonroad_version", "frame"):
+    for key in ("lane_markings", "recording_names", "recording_groups",
+                "commonroad_version", "frame"):
         merged: dict = {}
-        for t in tables:
-            merged.update(t.meta.get(key, {}))
+        for m in metas:
+            merged.update(m.get(key, {}))
         if merged:
             meta[key] = merged
-    meta.update(V.merge_reports([t.meta for t in tables]))
-    out.meta = meta
-    return out
+    meta.update(V.merge_reports(metas))
+    return meta
