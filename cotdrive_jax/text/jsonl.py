@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from cotdrive_jax.io_utils import atomic_path
@@ -29,6 +29,56 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
                 raise ValueError(f"{path}:{line_no}: expected a JSON object")
             out.append(rec)
     return out
+
+
+def iter_jsonl(path: str | os.PathLike, *, raw: bool = False
+               ) -> Iterator[tuple[int, dict, bytes]]:
+    """(line number, record, line bytes) of each record, one line in memory at a time;
+    a bad line is an error naming file and line, as in read_jsonl. `raw`: the line's
+    bytes are the third item (else b"")."""
+    path = Path(path)
+    with path.open("rb") as f:
+        for line_no, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}:{line_no}: not a JSON record ({e.msg})") from e
+            if not isinstance(rec, dict):
+                raise ValueError(f"{path}:{line_no}: expected a JSON object")
+            yield line_no, rec, (line if raw else b"")
+
+
+def count_lines(path: str | os.PathLike) -> int:
+    """Non-blank lines of a file (records of a finished JSONL file), streaming."""
+    with Path(path).open("rb") as f:
+        return sum(1 for line in f if line.strip())
+
+
+def cut_torn_tail(path: str | os.PathLike) -> None:
+    """Cut a torn last line (a kill mid-append) off a file, reading only its tail."""
+    path = Path(path)
+    if not path.exists():
+        return
+    size = path.stat().st_size
+    with path.open("r+b") as f:
+        end = size
+        while end > 0:  # find the last newline, reading backwards in blocks
+            start = max(0, end - 65_536)
+            f.seek(start)
+            block = f.read(end - start)
+            k = block.rfind(b"\n")
+            if k >= 0:
+                good_end = start + k + 1
+                break
+            end = start
+        else:
+            good_end = 0
+        if good_end < size:
+            log.warning("%s: dropping a torn last line (%d bytes) left by an interrupted run",
+                        path, size - good_end)
+            f.truncate(good_end)
 
 
 def repair_tail(path: str | os.PathLike) -> list[dict]:

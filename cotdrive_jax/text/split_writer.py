@@ -26,8 +26,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cotdrive_jax.io_utils import check_replaceable, mark_output, write_json
-from cotdrive_jax.text.jsonl import JsonlAppender, read_jsonl, repair_tail, write_jsonl
+from cotdrive_jax.io_utils import atomic_path, check_replaceable, mark_output, write_json
+from cotdrive_jax.text.jsonl import (
+    JsonlAppender,
+    count_lines,
+    cut_torn_tail,
+    iter_jsonl,
+    read_jsonl,
+    repair_tail,
+    write_jsonl,
+)
 
 log = logging.getLogger(__name__)
 
@@ -77,39 +85,69 @@ class SplitCounts:
 
 
 class SplitWriter:
-    """One split of OUT: `finished()` or `write(wanted, annotate_chunk, ...)`."""
+    """One split of OUT: `finished()` or `write(wanted, annotate_chunk, ...)`.
 
-    def __init__(self, out: Path, split: str, *, failures_are_records: bool = False):
+    `name` (default the split) names the files, e.g. "train.1-of-4" for one shard of a
+    sharded build (text.build_dataset --shard). Memory does not grow with the split's
+    records: the partial file is read back streaming, and written out in window order
+    line by line (records are appended in ascending window order).
+    """
+
+    def __init__(self, out: Path, split: str, *, failures_are_records: bool = False,
+                 name: str | None = None):
         self.split = split
-        self.final = out / f"{split}.jsonl"
-        self.partial = out / f"{split}.jsonl.partial"
-        self.failed = out / f"{split}.failed.jsonl"
+        name = name or split
+        self.final = out / f"{name}.jsonl"
+        self.partial = out / f"{name}.jsonl.partial"
+        self.failed = out / f"{name}.failed.jsonl"
         self.failures_are_records = failures_are_records
 
     def finished(self) -> SplitCounts | None:
         """The counts of a split already complete, else None."""
         if not self.final.exists():
             return None
-        failed = read_jsonl(self.failed) if self.failed.exists() else []
-        return SplitCounts(len(read_jsonl(self.final)), len(failed), 0)
+        failed = count_lines(self.failed) if self.failed.exists() else 0
+        return SplitCounts(count_lines(self.final), failed, 0)
 
-    def _done(self) -> set[int]:
-        done = {r["index"] for r in repair_tail(self.partial)}
-        failures = repair_tail(self.failed)
+    def _done(self) -> np.ndarray:
+        """Window indices already done (recorded, or failed where failures are no records)."""
+        cut_torn_tail(self.partial)
+        done = (np.fromiter((r["index"] for _, r, _ in iter_jsonl(self.partial)), np.int64)
+                if self.partial.exists() else np.zeros(0, np.int64))
+        failures = repair_tail(self.failed)  # few: kept in memory
+        fail_idx = np.array([r["index"] for r in failures], np.int64)
         if not self.failures_are_records:
-            return done | {r["index"] for r in failures}
-        keep = [r for r in failures if r["index"] in done]
+            return np.union1d(done, fail_idx)
+        keep = [r for r, ok in zip(failures, np.isin(fail_idx, done), strict=True) if ok]
         if len(keep) != len(failures):  # logged just before a kill; its record never landed
             write_jsonl(self.failed, keep)
-        return done
+        return np.unique(done)
+
+    def _write_final(self) -> int:
+        """Copy the partial file to the final one in window order; returns its records."""
+        n, last = 0, -1
+        with atomic_path(self.final) as tmp, tmp.open("wb") as f:
+            for _, rec, line in iter_jsonl(self.partial, raw=True):
+                if rec["index"] <= last:
+                    break
+                last = rec["index"]
+                f.write(line if line.endswith(b"\n") else line + b"\n")
+                n += 1
+            else:
+                return n
+        # Not in ascending order (appended by something else): sort in memory, as before.
+        log.warning("%s: records not in window order; sorting them in memory", self.partial)
+        records = sorted(read_jsonl(self.partial), key=lambda r: r["index"])
+        write_jsonl(self.final, records)
+        return len(records)
 
     def write(self, wanted: Sequence[int], annotate_chunk: AnnotateChunk, *, chunk: int,
               desc: str, progress: bool = True, all_failed_is_error: bool = False
               ) -> SplitCounts:
         """Annotate the `wanted` windows not yet done, `chunk` at a time (one durable
-        append each), then write the sorted split and remove the partial file."""
-        done = self._done()
-        todo = np.array([i for i in wanted if int(i) not in done], dtype=np.int64)
+        append each), then write the split in window order and remove the partial file."""
+        wanted = np.asarray(wanted, np.int64).reshape(-1)
+        todo = wanted[~np.isin(wanted, self._done())]
         bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="scene",
                    desc=desc, disable=not progress)
         with JsonlAppender(self.partial) as sink, JsonlAppender(self.failed) as failures:
@@ -120,20 +158,20 @@ class SplitWriter:
                 sink.write(records)
                 bar.update(len(idx))
         bar.close()
-        records = sorted(repair_tail(self.partial), key=lambda r: r["index"])
         failed = repair_tail(self.failed)
+        n_records = count_lines(self.partial)
         expected = len(wanted) - (0 if self.failures_are_records else len(failed))
-        if len(records) != expected:
-            raise RuntimeError(f"{self.partial}: {len(records)} records and {len(failed)} "
+        if n_records != expected:
+            raise RuntimeError(f"{self.partial}: {n_records} records and {len(failed)} "
                                f"failures for {len(wanted)} windows")
         if failed:
             log.warning("%s: %d of %d windows' answers did not parse; listed in %s",
                         self.split, len(failed), len(wanted), self.failed)
-            if all_failed_is_error and not records:
+            if all_failed_is_error and not n_records:
                 raise RuntimeError(f"every {self.split} window failed; first: "
                                    f"{failed[0]['error']}")
         else:
             self.failed.unlink(missing_ok=True)
-        write_jsonl(self.final, records)
+        n_records = self._write_final()
         self.partial.unlink()
-        return SplitCounts(len(records), len(failed), len(todo))
+        return SplitCounts(n_records, len(failed), len(todo))
