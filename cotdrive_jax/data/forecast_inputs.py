@@ -208,11 +208,13 @@ def pad_batch(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.nda
 
 def spread_subset(arrays: dict[str, np.ndarray], limit: int) -> dict[str, np.ndarray]:
     """`limit` windows spread evenly over the split (all of them when limit is 0 or more
-    than there are): a quick validation that still sees every part of the recordings."""
+    than there are): a quick validation that still sees every part of the recordings.
+    A subset is read into memory (`limit` windows); the whole split stays as it is
+    (memory-mapped fields, features read on demand), so validating on all of a
+    full-size val split streams it batch by batch instead of loading it."""
     n = len(next(iter(arrays.values())))
-    if not limit or limit >= n:  # every window: columns read on demand are read here
-        return {k: v if isinstance(v, np.ndarray) else np.asarray(v)
-                for k, v in arrays.items()}
+    if not limit or limit >= n:
+        return dict(arrays)
     idx = np.linspace(0, n - 1, int(limit)).round().astype(np.int64)
     return {k: v[idx] for k, v in arrays.items()}
 

@@ -103,7 +103,8 @@ def verification_windows(config, n: int) -> tuple[dict, object | None, str]:
         task = forecast_inputs.task_of(folders["windows"])
     except (FileNotFoundError, ValueError) as e:
         return random_windows(config.model, n), None, f"{n} random windows (no test split: {e})"
-    arrays = forecast_inputs.spread_subset(arrays, n)
+    # In memory: a few windows, compared field by field with the PyTorch twin.
+    arrays = {k: np.asarray(v) for k, v in forecast_inputs.spread_subset(arrays, n).items()}
     count = len(arrays["hist"])
     return arrays, task, f"{count} windows of the test split in {folders['windows']}"
 
