@@ -1,23 +1,34 @@
-"""Scale: prepare and training on highD-size generated data, time and peak memory.
+"""Scale: every stage on highD-size generated data, time and peak memory.
 
     python bench/scale.py --windows 500000 [--windows 6000000] [--train-steps 200]
-                          [--work /tmp/cotdrive_scale] [--out bench/results/scale.json]
+                          [--text-windows 2000]
+                          [--encode-windows 100] [--work /tmp/cotdrive_scale]
+                          [--out bench/results/scale.json]
 
-Data: distinct SUMO highway recordings (`simulate.run_highway`, seeds 1, 2, ..., 10
-recorded minutes each, highD files), as many as the target window count needs; they are
-generated once into `--work` and reused for every size (a size takes the first k
-recordings). Each stage runs in its own process; the parent samples the whole process
-tree (the stage and any worker processes) every 0.2 s from /proc and reports the peak of
-RSS and of RssAnon (anonymous memory: what the process holds itself; page cache of
-memory-mapped files, which the kernel can drop, does not count).
+Data: distinct SUMO highway recordings, both carriageways (`simulate.run_highway`,
+seeds 1, 2, ..., 10 recorded minutes each, written as highD files), as many as the
+target window count needs; they are generated once into `--work` and reused for every
+size (a size takes the first k recordings). Nothing is replicated: every recording is
+its own simulation. Each stage runs in its own process; the parent samples the whole
+process tree (the stage and any worker processes) every 0.2 s from /proc and reports
+the peak of RSS and of RssAnon (anonymous memory: what the processes hold themselves;
+page cache of memory-mapped files, which the kernel can drop, does not count).
 
-Stages per size: `prepare` (windows, split, leakage check, TFDS ArrayRecord copy) and
-`train` (`configs/sumo_highway.py`, no language input, the first `--train-steps` steps,
-then the test evaluation, which streams the test split). Text and features at this size
-are not measured here (see the README: the teacher and the encoder run on a sample).
+Stages per size:
+- `prepare`: windows, split, duplicates, leakage check, TFDS ArrayRecord shards;
+- `text`: the analytic teacher on `--text-windows` windows per split of the full-size
+  store (read memory-mapped), and `features`: MiniLM on the annotations of
+  `--encode-windows` windows per split (each stage's wall time includes its start-up and
+  model load; the steady rates, times 6M windows, are what full highD costs:
+  docs/text_at_scale.md);
+- `train`: `configs/sumo_highway.py` without language input, the first
+  `--train-steps` steps from the memory-mapped store (and, at the smallest size only,
+  `train_in_memory`: the same with `data.in_memory=True`, the in-memory baseline);
+- `evaluate`: the test split, streamed batch by batch, model and constant velocity.
 Targets (issue 15): training peak RssAnon < 3 GB at every size and flat between sizes
 (within 20%); prepare of 6M windows < 15 min on 2 cores; training samples/s at the
-largest size within 10% of the smallest.
+largest size within 10% of the in-memory figure at the smallest. `targets` in the JSON
+holds each with its measured value.
 """
 
 from __future__ import annotations
@@ -133,12 +144,16 @@ def main(argv=None) -> None:
     p.add_argument("--windows", type=int, action="append", default=None,
                    help="target window count (repeatable; default 500000)")
     p.add_argument("--train-steps", type=int, default=200)
+    p.add_argument("--text-windows", type=int, default=2000,
+                   help="windows per split for the teacher stage")
+    p.add_argument("--encode-windows", type=int, default=100,
+                   help="windows per split for the features (encoder) stage")
     p.add_argument("--work", default="/tmp/cotdrive_scale")
     p.add_argument("--per-recording", type=int, default=None,
                    help="windows per recording (default: measured on recording 1)")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "scale.json"))
     args = p.parse_args(argv)
-    sizes = args.windows or [500_000]
+    sizes = sorted(args.windows or [500_000])
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     first = generate(work, 1)
@@ -151,7 +166,10 @@ def main(argv=None) -> None:
         meta = json.loads((work / "probe" / "meta.json").read_text())
         per = sum(meta["counts"].values())
     results = {"machine": machine(), "minutes_per_recording": MINUTES,
-               "windows_per_recording": per, "train_steps": args.train_steps, "sizes": {}}
+               "data": "distinct SUMO highway recordings, both carriageways, highD files",
+               "windows_per_recording": per, "train_steps": args.train_steps,
+               "text_windows_per_split": args.text_windows,
+               "encode_windows_per_split": args.encode_windows, "sizes": {}}
     for size in sizes:
         k = max(1, -(-size // per))
         scenes = subset(generate(work, k), k, work / f"src_{size}")
@@ -165,37 +183,104 @@ def main(argv=None) -> None:
         row["windows"] = meta["counts"]
         row["leakage"] = meta["leakage"]
         row["disk_bytes"] = sum(f.stat().st_size for f in prepared.rglob("*") if f.is_file())
-        train_dir = work / f"train_{size}"
-        shutil.rmtree(train_dir, ignore_errors=True)
-        row["train"] = run_measured(
-            [sys.executable, "-m", "cotdrive_jax.train", "--config",
-             str(ROOT / "configs" / "sumo_highway.py"), "--workdir", str(train_dir),
-             f"--config.data.windows={prepared}", "--config.language.source=none",
-             f"--config.train.max_steps={args.train_steps}", "--config.eval.figures=0"],
-            work / f"train_{size}.log")
-        summary = json.loads((train_dir / "summary.json").read_text())
-        row["train"]["samples_per_s"] = summary.get("samples_per_s")
-        row["train"]["steps"] = summary.get("steps")
+        row.update(text_stages(prepared, work / f"text_{size}", args.text_windows,
+                               args.encode_windows, work))
+        for name, extra in (("train", []), ("train_in_memory", ["--config.data.in_memory=True"])):
+            if name == "train_in_memory" and size != sizes[0]:
+                continue
+            train_dir = work / f"{name}_{size}"
+            shutil.rmtree(train_dir, ignore_errors=True)
+            row[name] = run_measured(
+                [sys.executable, "-m", "cotdrive_jax.train", "--config",
+                 str(ROOT / "configs" / "sumo_highway.py"), "--workdir", str(train_dir),
+                 f"--config.data.windows={prepared}", "--config.language.source=none",
+                 f"--config.train.max_steps={args.train_steps}", "--config.eval.figures=0",
+                 *extra], work / f"{name}_{size}.log")
+            summary = json.loads((train_dir / "summary.json").read_text())
+            row[name]["samples_per_s"] = summary.get("samples_per_s")
+            row[name]["steps"] = summary.get("steps")
+        row["evaluate"] = run_measured(
+            [sys.executable, "-m", "cotdrive_jax.evaluate", "--workdir",
+             str(work / f"train_{size}"), "--figures", "0"], work / f"evaluate_{size}.log")
+        report = json.loads((work / f"train_{size}" / "eval" / "test.json").read_text())
+        row["evaluate"]["windows"] = report["windows"]
+        row["evaluate"]["windows_per_s"] = round(report["windows"] / report["seconds"], 1)
+        row["evaluate"]["rmse_avg"] = report["model"].get("rmse_avg")
         results["sizes"][str(size)] = row
+        results["targets"] = targets(results)
         write_json(args.out, results)
         print(table(results))
     print(table(results))
 
 
+def text_stages(prepared: Path, out: Path, limit: int, encode: int, work: Path) -> dict:
+    """The teacher on `limit` windows per split; the encoder on the annotations of
+    `encode` windows per split (MiniLM is ~50x slower than the teacher)."""
+    row = {}
+    for stage, folder, n in (("text", out, limit), ("features", Path(f"{out}_enc"), encode)):
+        teach = run_measured(
+            [sys.executable, "-m", "cotdrive_jax.text.build_dataset", "--windows",
+             str(prepared), "--teacher", "analytic", "--out", str(folder), "--limit",
+             str(n), "--force", "--no-progress"], work / f"{folder.name}.log")
+        records = sum(1 for s in ("train", "val", "test") if (folder / f"{s}.jsonl").exists()
+                      for _ in open(folder / f"{s}.jsonl"))
+        if stage == "text":
+            row["text"] = {**teach, "windows": records}
+            continue
+        row["features"] = run_measured(
+            [sys.executable, "-m", "cotdrive_jax.text.features", "--dataset", str(folder),
+             "--no-progress"], work / f"{folder.name}_features.log")
+        row["features"]["texts"] = records
+    return row
+
+
+def targets(results: dict) -> dict:
+    """Issue 15's targets with the measured values (None where not measured yet)."""
+    gib = 1 << 30
+    rows = list(results["sizes"].values())
+    small, large = rows[0], rows[-1]
+    anon = [r["train"]["rss_anon"] for r in rows]
+    n_large = sum(large["windows"].values())
+    out = {"train_rss_anon_gib_max": {"value": round(max(anon) / gib, 3), "target": "< 3",
+                                      "met": max(anon) < 3 * gib},
+           "train_rss_anon_growth": {"value": round(anon[-1] / anon[0], 3),
+                                     "target": "<= 1.2", "met": anon[-1] <= 1.2 * anon[0]}}
+    if n_large >= 5_000_000:
+        out["prepare_6m_minutes"] = {"value": round(large["prepare"]["seconds"] / 60, 1),
+                                     "target": "< 15",
+                                     "met": large["prepare"]["seconds"] < 15 * 60}
+    base = small.get("train_in_memory", {}).get("samples_per_s")
+    got = large["train"].get("samples_per_s")
+    if base and got:
+        out["train_samples_per_s_vs_in_memory"] = {
+            "value": round(got / base, 3), "target": ">= 0.9", "met": got >= 0.9 * base}
+    return out
+
+
 def table(results: dict) -> str:
     gib = 1 << 30
+
+    def mem(stage):
+        return f"{stage['rss_anon'] / gib:.2f} / {stage['rss'] / gib:.2f}"
     lines = ["| windows | recordings | prepare s | prepare peak RssAnon / RSS (GiB) | "
-             "train samples/s | train peak RssAnon / RSS (GiB) | disk (GiB) | leakage |",
-             "|---|---|---|---|---|---|---|---|"]
+             "teacher windows/s | MiniLM texts/s | train samples/s (in memory) | "
+             "train peak RssAnon / RSS (GiB) | evaluate windows/s | evaluate peak RssAnon "
+             "/ RSS (GiB) | disk (GiB) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["sizes"].values():
         n = sum(row["windows"].values())
-        pr, tr = row["prepare"], row["train"]
+        pr, tr, ev = row["prepare"], row["train"], row["evaluate"]
+        mem_train = row.get("train_in_memory", {}).get("samples_per_s")
         lines.append(
-            f"| {n:,} | {row['recordings']} | {pr['seconds']:.0f} | "
-            f"{pr['rss_anon'] / gib:.2f} / {pr['rss'] / gib:.2f} | "
-            f"{tr.get('samples_per_s') or 0:.0f} | {tr['rss_anon'] / gib:.2f} / "
-            f"{tr['rss'] / gib:.2f} | {row['disk_bytes'] / gib:.1f} | "
-            f"{row['leakage'].get('test', 0):.2%} |")
+            f"| {n:,} | {row['recordings']} | {pr['seconds']:.0f} | {mem(pr)} | "
+            f"{row['text']['windows'] / row['text']['seconds']:.0f} | "
+            f"{row['features']['texts'] / row['features']['seconds']:.1f} | "
+            f"{tr.get('samples_per_s') or 0:.0f}"
+            + (f" ({mem_train:.0f})" if mem_train else "") + f" | {mem(tr)} | "
+            f"{ev['windows_per_s']:.0f} | {mem(ev)} | {row['disk_bytes'] / gib:.1f} |")
+    for name, t in (results.get("targets") or {}).items():
+        lines.append(f"\n{name}: {t['value']} (target {t['target']}): "
+                     f"{'met' if t['met'] else 'NOT met'}")
     return "\n".join(lines)
 
 

@@ -106,6 +106,9 @@ def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
     c.data.feature_slug = ""  # features/<slug>/; "" = the only one there
     c.data.prepare = prepare  # how to make the folders above (shown when they are missing)
     c.data.worker_count = 0  # grain worker processes (0: a prefetch thread)
+    # Read the train split's window fields into memory (only where they fit: ~4 KB a
+    # window); False reads them memory-mapped from the store, page by page.
+    c.data.in_memory = False
     c.data.prefetch = 2
 
     # Where F_s comes from. "teacher": the teacher's annotations (data.text). Issue 5 adds

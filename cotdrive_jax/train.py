@@ -334,6 +334,9 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     train_arrays = forecast_inputs.forecast_arrays(
         folders["windows"], folders["text"], "train", slug=folders["slug"],
         text_dim=config.model.get("text_dim", 384))
+    if config.data.get("in_memory", False):
+        train_arrays = {k: np.array(v) if isinstance(v, np.memmap) else v
+                        for k, v in train_arrays.items()}
     config = resolve_config(config, task, train_arrays["text_feat"].shape[1])
     if lead:
         save_config(config, workdir)
