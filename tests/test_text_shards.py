@@ -200,7 +200,7 @@ def test_text_sample_deterministic_sized_separate_and_trainable(windows, tmp_pat
     picked = [r["index"] for r in recs if r["source"] == "fixture"][4:]
     assert picked == sorted(bd.sample_indices(arrays, 8).tolist())
     assert len({arrays["frame"][i] for i in picked}) == 8  # spread in time
-    assert set(a["balance"]) == {"fixture", "all"}  # both folders' source is "fixture"
+    assert set(a["balance"]) == {"fixture[0]", "fixture[1]", "all"}  # same source twice
     assert abs(sum(a["balance"]["all"]["lateral"]["sample"].values()) - 1) < 1e-3
     assert len(sft_data.read_records(tmp_path / "a", "train")) == 12  # what finetune reads
     assert len(sft_data.read_records(tmp_path / "a", "val")) == 2

@@ -1,7 +1,10 @@
 """Build Highway-Text / Urban-Text: teacher annotations of prepared windows, as JSONL.
 
     python -m cotdrive_jax.text.build_dataset --windows DIR --teacher analytic --out DIR \
-        [--no-cot] [--limit N] [--option KEY=VALUE ...] [--features] [--encoder FOLDER]
+        [--no-cot] [--limit N] [--option KEY=VALUE ...] [--features] [--encoder FOLDER] \
+        [--shard K/N | --workers W]
+    python -m cotdrive_jax.text.build_dataset --windows NGSIM_DIR --windows HIGHD_DIR \
+        --text-sample paper --out SAMPLE_DIR          # the student's fine-tuning sample
 
 Writes OUT/{train,val,test}.jsonl, one record per window, in window order:
   id          stable window id "r<recording>-a<agent>-f<frame>"
@@ -26,6 +29,18 @@ listed in OUT/{split}.failed.jsonl with its window id and the error, and the bui
 on; bad windows and an endpoint that stays down stop it instead, losing nothing written.
 The openai teacher's answer cache defaults to OUT.answers.jsonl beside OUT, so paid
 answers survive --force and a killed run asks nothing twice.
+
+At full size (docs/text_at_scale.md): `--shard K/N` annotates windows K::N of each split
+into OUT/shards/{split}.K-of-N.jsonl (resumable on its own, as above); the shard that
+finishes last merges the shards streaming (round-robin by `index`) into OUT/{split}.jsonl,
+byte-identical to an unsharded build. Shard processes may start and finish at once (an
+flock on OUT's marker orders them); each keeps its own answer cache (.shard-K-of-N).
+`--workers W` runs shards 0..W-1 of W as spawned processes on this machine and merges.
+
+`--text-sample N|paper` is the other job: N training scenes for the student's fine-
+tuning (lm.finetune reads OUT/train.jsonl and OUT/val.jsonl, 10% as many from the val
+splits), spread over recordings and time, in their own OUT with the label balance in
+meta.json; `paper` is Highway-Text's 4,327 NGSIM + 2,279 highD scenes (give both folders).
 """
 
 from __future__ import annotations
@@ -449,7 +464,8 @@ def build_text_sample(*, windows: Sequence[str | Path], out: str | Path,
         for i, (w, src, size) in enumerate(zip(folders, sources, sizes, strict=True)):
             if not store.has_split(w, split):
                 continue
-            want = size if split == "train" else max(1, round(size * val_fraction))
+            want = size if split == "train" else (max(1, round(size * val_fraction))
+                                                  if size else 0)
             arrays = store.load_split(w, split)
             among = sample_indices(arrays, want)
             name = f"{split}.{i}"
@@ -460,7 +476,8 @@ def build_text_sample(*, windows: Sequence[str | Path], out: str | Path,
             names.append(name)
             if split == "train":
                 mix.append({key: arrays[key][among] for key in ("lat", "lon")})
-                balance[src] = {
+                label = src if sources.count(src) == 1 else f"{src}[{i}]"
+                balance[label] = {
                     d: {"sample": _balance(arrays[key][among], classes),
                         "split": _balance(arrays[key], classes)}
                     for d, key, classes in (("lateral", "lat", LATERAL),
