@@ -117,11 +117,16 @@ def evaluate_teacher(teacher, arrays: dict[str, np.ndarray], task: TaskSpec,
 
 
 def _future_rmse(arrays, task, indices, facts, annotations) -> dict[str, dict[str, float]]:
-    """RMSE (m) of the annotation's Future points at each horizon, and of constant
-    velocity (the target's velocity over its last second), over windows valid there."""
+    """RMSE (m) of the annotation's Future points at each horizon, and of evaluate's
+    constant-velocity baseline (baselines.constant_velocity: the very function the
+    teacher's facts take their constant velocity from), over windows valid there."""
+    from cotdrive_jax.baselines import constant_velocity
+
     out = {}
     points = [annotation_future(a) for a in annotations]
-    vel = np.array([[f.target.vx, f.target.vy] for f in facts])
+    cv_all = constant_velocity(hist=arrays["hist"][indices],
+                               hist_valid=arrays["hist_valid"][indices],
+                               fut_steps=task.fut_steps, dt=task.dt)
     for j, (h, _, _) in enumerate(points[0]):
         step = int(round(h * task.rate_hz)) - 1
         if step >= task.fut_steps:
@@ -131,7 +136,7 @@ def _future_rmse(arrays, task, indices, facts, annotations) -> dict[str, dict[st
             continue
         true = arrays["fut"][indices, step][ok]
         pred = np.array([[p[j][1], p[j][2]] for p in points])[ok]
-        cv = vel[ok] * h
+        cv = cv_all[:, step][ok]
         out[f"{h:g}s"] = {
             "teacher": round(float(np.sqrt(((pred - true) ** 2).sum(1).mean())), 3),
             "constant_velocity": round(float(np.sqrt(((cv - true) ** 2).sum(1).mean())), 3),
@@ -160,9 +165,12 @@ def format_report(report: dict) -> str:
         lines += [f"  {c:>11} " + " ".join(f"{v:>6}" for v in row)
                   for c, row in zip(a.classes, a.confusion.tolist(), strict=True)]
     if report["future_rmse_m"]:
-        lines += ["", "future RMSE (m): " + "; ".join(
-            f"{h} {v['teacher']:.2f} (constant velocity {v['constant_velocity']:.2f})"
-            for h, v in report["future_rmse_m"].items())]
+        rm = report["future_rmse_m"]
+        lines += ["", "future RMSE (m)    " + "".join(f"{h:>7}" for h in rm),
+                  "  teacher          " + "".join(f"{v['teacher']:>7.2f}" for v in rm.values()),
+                  "  constant velocity" + "".join(f"{v['constant_velocity']:>7.2f}"
+                                                  for v in rm.values()),
+                  "  (constant velocity: baselines.constant_velocity, as evaluate's baseline)"]
     return "\n".join(lines)
 
 

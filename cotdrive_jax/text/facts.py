@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from cotdrive_jax.baselines import constant_velocity
 from cotdrive_jax.data.tasks import FEATURES, TaskSpec, window_schema
 from cotdrive_jax.data.tracks import AgentType
 from cotdrive_jax.text.driver_models import closest_approach
@@ -98,6 +99,10 @@ class TargetFacts(AgentFacts):
     #                                  inferred from the lateral shift, lane ids unknown)
     lane_cue: str | None  # "left"/"right": lateral speed beyond LANE_CUE_MPS
     turn_cue: str | None  # "left"/"right": yaw rate beyond TURN_CUE_DEG_S
+    # The constant-velocity baseline's velocity (baselines.constant_velocity: the last two
+    # valid history points), m/s, target frame; None in facts written before it existed.
+    cv_vx: float | None = dataclasses.field(default=None, kw_only=True)
+    cv_vy: float | None = dataclasses.field(default=None, kw_only=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,6 +345,10 @@ def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool
         # Lanes unknown: more than half a lane moved is a change, at a time unknown.
         lane_change = "right" if shift > 0 else "left"
     vx, yaw_deg = kin["vx"], math.degrees(kin["yaw"])
+    # One step of evaluate's constant-velocity baseline from t0 (the target is at the
+    # origin at t0), divided by dt: the very velocity the baseline extrapolates.
+    cv = constant_velocity(hist=h[None], hist_valid=np.asarray(valid, bool)[None],
+                           fut_steps=1, dt=dt)[0, 0].astype(np.float64) - h[last, :2]
     lane_cue = None
     if highway and abs(vx) >= LANE_CUE_MPS:
         lane_cue = "right" if vx > 0 else "left"
@@ -356,7 +365,7 @@ def _target_facts(h, valid, lane_valid, type_name, size, dt, *, lane_known: bool
         yaw_rate_deg_s=_r(yaw_deg, 3),
         heading_change_deg=_r(math.degrees(_wrap(h[last, _HEAD] - h[start, _HEAD]))),
         lane_change=lane_change, lane_change_ago_s=None if ago is None else _r(ago),
-        lane_cue=lane_cue, turn_cue=turn_cue)
+        lane_cue=lane_cue, turn_cue=turn_cue, cv_vx=_r(cv[0] / dt, 3), cv_vy=_r(cv[1] / dt, 3))
 
 
 def _direction(heading_deg: float, speed: float) -> str:

@@ -57,6 +57,7 @@ class Lanelet:
     right_same: bool = False
     predecessors: tuple[int, ...] = ()
     successors: tuple[int, ...] = ()
+    speed_limit: float | None = None  # m/s, 2018b `<speedLimit>` where the file has one
 
     @property
     def centre(self) -> np.ndarray:
@@ -111,10 +112,15 @@ def parse_lanelets(path: str | Path) -> list[Lanelet]:
                 if a is not None and a.get("ref") else (None, False)
         adj_l, same_l = ref("adjacentLeft")
         adj_r, same_r = ref("adjacentRight")
+        try:
+            limit = float(el.findtext("speedLimit"))
+        except (TypeError, ValueError):
+            limit = None
         out.append(Lanelet(
             int(el.get("id")), bounds[0], bounds[1], adj_l, same_l, adj_r, same_r,
             tuple(int(p.get("ref")) for p in el.iterfind("predecessor")),
-            tuple(int(p.get("ref")) for p in el.iterfind("successor"))))
+            tuple(int(p.get("ref")) for p in el.iterfind("successor")),
+            limit if limit is not None and np.isfinite(limit) and limit > 0 else None))
     return out
 
 
@@ -251,6 +257,123 @@ class RoadNetwork:
                 h[m] = wrap_angle(np.asarray(heading, np.float64)[m] - tangent)
         return s, d, h
 
+    def from_road(self, s, d, direction: int) -> tuple[np.ndarray, np.ndarray]:
+        """Map x, y of road-frame points (s, d) of a direction (to_road's inverse; the end
+        segments extend straight past the reference's ends, as in `project`)."""
+        ref = self.references[direction]
+        s, d = np.atleast_1d(np.asarray(s, np.float64)), np.atleast_1d(np.asarray(d, np.float64))
+        cum = _arc(ref)
+        j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(ref) - 2)
+        seg = ref[j + 1] - ref[j]
+        unit = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
+        foot = ref[j] + (s - cum[j])[:, None] * unit
+        normal = np.c_[-unit[:, 1], unit[:, 0]]  # to the left of the direction of travel
+        p = foot + d[:, None] * normal
+        return p[:, 0], p[:, 1]
+
+    def _s_range(self, i: int) -> tuple[float, float]:
+        if not hasattr(self, "_ranges"):
+            self._ranges = {}
+        if i not in self._ranges:
+            s, _, _ = project(self._centres[i], self.references[self.direction[i]])
+            self._ranges[i] = (float(s.min()), float(s.max()))
+        return self._ranges[i]
+
+    def _beside(self, i: int, side: str) -> int | None:
+        ll = self.lanelets[i]
+        j, same = (ll.adj_left, ll.left_same) if side == "left" else (ll.adj_right,
+                                                                       ll.right_same)
+        return j if j is not None and same and j in self.lanelets else None
+
+    def _isolated(self, i: int) -> bool:
+        return self._beside(i, "left") is None and self._beside(i, "right") is None
+
+    def _from_ramp(self, i: int, depth: int = 4) -> bool:
+        """The lanelet began as a ramp: an isolated lanelet among its predecessors."""
+        todo, seen = [i], set()
+        for _ in range(depth):
+            nxt = []
+            for k in todo:
+                for j in self.lanelets[k].predecessors:
+                    if j in self.lanelets and j not in seen:
+                        if self._isolated(j):
+                            return True
+                        seen.add(j)
+                        nxt.append(j)
+            todo = nxt
+        return False
+
+    def _across(self, i: int) -> tuple[int, int]:
+        """(lanes side by side at lanelet i, its lane there with 1 = leftmost)."""
+        left, right = 0, 0
+        for side in ("left", "right"):
+            cur, seen = i, {i}
+            while (j := self._beside(cur, side)) is not None and j not in seen:
+                seen.add(j)
+                cur = j
+                if side == "left":
+                    left += 1
+                else:
+                    right += 1
+        return left + right + 1, left + 1
+
+    def context_at(self, x: float, y: float, *, lookahead_m: float = 200.0
+                   ) -> LaneContext | None:
+        """LaneContext of a map point (None outside every lanelet): lanes here, the
+        point's lane, ramps, a lane that ends, where the map ends, the speed limit."""
+        lid = int(self.locate(np.array([x]), np.array([y]))[0])
+        if lid < 0:
+            return None
+        direction = self.direction[lid]
+        s0 = float(project(np.array([[x, y]]), self.references[direction])[0][0])
+        road_end = max(self._s_range(i)[1] for i, d in self.direction.items()
+                       if d == direction)
+        lanes, lane = self._across(lid)
+        on_ramp = self._isolated(lid)
+        # Walk the point's chain of successors (the first, then the through one).
+        chain, cur, seen = [lid], lid, {lid}
+        while True:
+            nxt = [j for j in self.lanelets[cur].successors if j in self.lanelets
+                   and j not in seen]
+            if not nxt or self._s_range(cur)[1] - s0 > lookahead_m:
+                break
+            through = [j for j in nxt if not self._isolated(j)] or nxt
+            cur = through[0]
+            seen.add(cur)
+            chain.append(cur)
+        end = self._s_range(chain[-1])[1]
+        lane_ends = (end - s0 if not self.lanelets[chain[-1]].successors
+                     and end < road_end - 5.0 and end - s0 <= lookahead_m else None)
+        ramp_joins = None
+        if on_ramp:
+            joined = next((k for k in chain if not self._isolated(k)), None)
+            ramp_joins = (max(self._s_range(joined)[0] - s0, 0.0) if joined is not None
+                          else None)
+        off_ramp = None
+        for k in chain:
+            outs = [j for j in self.lanelets[k].successors if j in self.lanelets
+                    and self._isolated(j)]
+            if outs and not self._isolated(k) and len(self.lanelets[k].successors) > 1:
+                off_ramp = max(self._s_range(k)[1] - s0, 0.0)
+                break
+        ramps: dict[str, float | None] = {"left": None, "right": None}
+        for side in ramps:
+            for k in chain:
+                j = self._beside(k, side)
+                if j is not None and self._from_ramp(j):
+                    d = max(self._s_range(j)[0] - s0, 0.0)
+                    if d <= lookahead_m:
+                        ramps[side] = d
+                    break
+        ahead = next((k for k in chain if self._s_range(k)[1] - s0 >= lookahead_m), chain[-1])
+        limits = [self.lanelets[lid].speed_limit]
+        return LaneContext(
+            lanelet=lid, lanes=lanes, lane=lane, on_ramp=on_ramp, ramp_joins_m=ramp_joins,
+            auxiliary=not on_ramp and self._from_ramp(lid), lane_ends_m=lane_ends,
+            right_ramp_m=ramps["right"], left_ramp_m=ramps["left"], off_ramp_m=off_ramp,
+            lanes_ahead=self._across(ahead)[0], map_ahead_m=max(road_end - s0, 0.0),
+            speed_limit=limits[0])
+
     def lane_lines(self, direction: int) -> list[float]:
         """Road-frame y (metres) of the lane bounds of a direction (bounds within 0.5 m merged)."""
         ref = self.references[direction]
@@ -268,6 +391,27 @@ class RoadNetwork:
             else:
                 merged.append([v])
         return [round(float(np.mean(g)), 1) for g in merged]
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneContext:
+    """What the map says about one point of a road (RoadNetwork.context_at). Distances
+    are metres along the direction's reference line from the point; None: not within
+    the look-ahead (or not on the map)."""
+
+    lanelet: int  # the lanelet holding the point
+    lanes: int  # same-direction lanes side by side here, the point's included
+    lane: int  # the point's lane here, 1 = leftmost
+    on_ramp: bool  # the point's lanelet is beside no lane: a ramp before it joins
+    ramp_joins_m: float | None  # on a ramp: where it joins the road
+    auxiliary: bool  # the point's lane began as an on-ramp (an auxiliary / merge lane)
+    lane_ends_m: float | None  # the point's lane ends here, short of the road's end
+    right_ramp_m: float | None  # an on-ramp joins beside the lane to the right (0: already)
+    left_ramp_m: float | None
+    off_ramp_m: float | None  # the point's lane (or its chain) diverges into a ramp
+    lanes_ahead: int  # lanes side by side at the look-ahead (or where the map ends)
+    map_ahead_m: float  # the map (the recorded stretch) ends this far ahead
+    speed_limit: float | None  # m/s, where the file gives one
 
 
 def project(points: np.ndarray, ref: np.ndarray, budget: int = 1 << 21):

@@ -51,6 +51,7 @@ from cotdrive_jax.text.facts import (
     traffic_level,
     type_text,
 )
+from cotdrive_jax.text.map_facts import MapFacts, describe_map, load_map_index
 
 VERSION = "4"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
@@ -78,6 +79,19 @@ class AnalyticParams:
     turn_total_deg: float = 90.0  # a junction turn, in all
     yield_ttc_s: float = 4.5  # urban: critical gap (s) a turning target needs
     committed_mps2: float = 0.5  # urban: accelerating this hard, the turn is committed
+    # Fitted on real traffic (text/calibrate.py; docs/teacher_calibration.md):
+    seen_change_max_s: float = math.inf  # a change seen longer ago than this predicts keep
+    pred_decel_ratio: float = 0.8  # predicted speed ratio below this: decelerate ...
+    pred_accel_ratio: float = 1.25  # ... above this: accelerate (the labels use 0.8/1.25)
+    idm_accel_scale: float = 1.0  # x each type's IDM maximum acceleration
+    idm_decel_scale: float = 1.0  # x each type's IDM comfortable deceleration
+    idm_headway_scale: float = 1.0  # x each type's IDM desired time headway
+    future_cv: bool = False  # Future: constant velocity (baselines.constant_velocity) ...
+    cv_correction: float = 1.0  # ... plus this x IDM's deviation from constant speed
+    # With map facts (option map=DIR; text/map_facts.py):
+    map_lane_limits: bool = True  # no drift / MOBIL change toward a side the map has no lane
+    merge_cue_mps: float = 0.1  # on a ramp, an auxiliary or an ending lane: a drift toward
+    #                             the through lanes this fast is a lane change under way
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +138,7 @@ class Reasoning:
     min_thw: tuple[int, float] | None
     risk: str
     chain_of_thought: bool = True  # False: reason_direct's one pass (the CoT ablation)
+    road_map: MapFacts | None = None  # the map's facts (None: history-only teacher)
 
 
 def _desired_speed(v: float, accel_mean: float, p: AnalyticParams) -> float:
@@ -136,6 +151,10 @@ def _driver(type_name: str, v: float, gap: float, p: AnalyticParams) -> dm.IDMPa
     """The type's IDM parameters, with the time headway lowered to what the driver shows it
     accepts now (a driver steady at 1 s behind its leader is not about to brake)."""
     base = dm.TYPE_IDM[type_name]
+    if (p.idm_accel_scale, p.idm_decel_scale, p.idm_headway_scale) != (1.0, 1.0, 1.0):
+        base = dataclasses.replace(base, a_max=base.a_max * p.idm_accel_scale,
+                                   b_comf=base.b_comf * p.idm_decel_scale,
+                                   headway_s=base.headway_s * p.idm_headway_scale)
     if math.isfinite(gap) and v > 1.0:
         shown = (gap - base.s0) / v
         return dataclasses.replace(base, headway_s=float(np.clip(shown, p.min_headway_s,
@@ -279,8 +298,10 @@ def _classify_ratio(ratio: float, *, decel: float = 0.8, accel: float = 1.25) ->
     return "decelerate" if ratio < decel else "accelerate" if ratio > accel else "keep"
 
 
-def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reasoning:
-    """All four steps' conclusions from the facts (no text)."""
+def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams(),
+           road_map: MapFacts | None = None) -> Reasoning:
+    """All four steps' conclusions from the facts (no text); `road_map`: the map's facts
+    of the target (map-aware teacher), None for the history-only one."""
     p = params
     t = facts.target
     dt = 1.0 / facts.rate_hz
@@ -304,7 +325,7 @@ def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reas
     conflict, conflict_s, yields, turn_deg = None, None, False, 0.0
     if highway:
         options = tuple(_lane_option(facts, s, v0, a_idm, leader, p) for s in ("left", "right"))
-        lateral, why = _highway_lateral(facts, options, p)
+        lateral, why = _highway_lateral(facts, options, p, road_map)
     else:
         turn_deg = _predicted_turn_deg(t, horizon, p)
         lateral, why = "keep", "none"
@@ -340,7 +361,7 @@ def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reas
             speeds, dist = rollout(min(follow_gap, stop), 0.0, 0.0)
     mean_future = float(np.mean(speeds))
     ratio = _speed_ratio(mean_future, t.speed_mean)
-    longitudinal = _classify_ratio(ratio)
+    longitudinal = _classify_ratio(ratio, decel=p.pred_decel_ratio, accel=p.pred_accel_ratio)
 
     future = _future(facts, lateral, dist, dt, steps, p, turn_deg)
     urg, scene_u, min_ttc, min_thw, risk = _risk(facts)
@@ -348,7 +369,8 @@ def reason(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reas
         desired_speed=v0, leader=leader, accel_idm=a_idm, options=options, conflict=conflict,
         conflict_s=conflict_s, yields=yields, lateral=lateral, lateral_why=why, turn_deg=turn_deg,
         ratio=ratio, mean_future_speed=mean_future, longitudinal=longitudinal, future=future,
-        urgency=urg, scene_urgency=scene_u, min_ttc=min_ttc, min_thw=min_thw, risk=risk)
+        urgency=urg, scene_urgency=scene_u, min_ttc=min_ttc, min_thw=min_thw, risk=risk,
+        road_map=road_map if highway else None)
 
 
 def reason_direct(facts: SceneFacts, params: AnalyticParams = AnalyticParams()) -> Reasoning:
@@ -417,17 +439,35 @@ def _predicted_turn_deg(t, horizon: float, p: AnalyticParams) -> float:
     return math.copysign(min(abs(ahead), left), ahead)
 
 
-def _highway_lateral(facts: SceneFacts, options, p: AnalyticParams) -> tuple[str, str]:
+def _highway_lateral(facts: SceneFacts, options, p: AnalyticParams,
+                     road_map: MapFacts | None = None) -> tuple[str, str]:
     t = facts.target
-    if t.lane_change is not None:
+    if t.lane_change is not None and (t.lane_change_ago_s is None
+                                      or t.lane_change_ago_s <= p.seen_change_max_s):
         return t.lane_change, "lane change seen"
     side = "right" if t.vx > 0 else "left"
-    if abs(t.vx) >= p.lane_cue_mps:
+    if road_map is not None:
+        # The map knows where lanes are: no change toward a side without one, and a
+        # driver who must leave its lane (a ramp, an auxiliary or an ending lane) shows it
+        # with a slighter drift toward the through lanes.
+        room = {"left": road_map.lanes_left, "right": road_map.lanes_right}
+        must = road_map.merge_side or ("left" if road_map.auxiliary and room["left"] else None)
+        if must is not None and side == must and abs(t.vx) >= p.merge_cue_mps:
+            return side, "merging"
+        if p.map_lane_limits and room[side] == 0 and not road_map.on_ramp:
+            options = tuple(o for o in options if room[o.side] > 0)
+            if abs(t.vx) >= p.lane_cue_mps:
+                return "keep", "no lane"
+            side = None
+        options = tuple(dataclasses.replace(o, seen=room[o.side] > 0) for o in options)
+    if side is None:
+        pass
+    elif abs(t.vx) >= p.lane_cue_mps:
         return side, "lateral drift"
-    if abs(t.vx) >= p.weak_cue_mps:
+    if side is not None and abs(t.vx) >= p.weak_cue_mps:
         # A slight drift is a lane change only where MOBIL finds it plausible: a safe
         # change toward a lane in use with a positive incentive.
-        o = options[0] if side == "left" else options[1]
+        o = next(o for o in options if o.side == side)
         if o.safe and o.incentive > p.weak_cue_incentive_mps2 and (o.seen or not
                                                                    p.require_lane_evidence):
             return side, "slight drift, plausible"
@@ -459,8 +499,13 @@ def _future(facts: SceneFacts, lateral: str, dist, dt, steps, p: AnalyticParams,
             x = dm.min_jerk_lateral(np.maximum(times - p.lane_change_delay_s, 0.0),
                                     distance=sign * LANE_WIDTH_M, duration=p.lane_change_s)
         else:  # keeping the lane (or settled after a change): a small drift fades
-            x = t.vx * p.drift_tau_s * (1.0 - np.exp(-times / p.drift_tau_s))
+            vx = t.cv_vx if p.future_cv and t.cv_vx is not None else t.vx
+            x = vx * p.drift_tau_s * (1.0 - np.exp(-times / p.drift_tau_s))
         y = np.asarray(dist)
+        if p.future_cv and t.cv_vy is not None:
+            # Constant velocity (evaluate's baseline rule, from the facts) plus the part
+            # of IDM's profile that departs from holding the current speed.
+            y = t.cv_vy * times + p.cv_correction * (y - t.speed * times)
     else:
         # The path turns by the predicted heading change (the one the maneuver is read
         # from), with the fading rate profile of along_turn: Future and Maneuver agree.
@@ -573,6 +618,8 @@ def _background(facts: SceneFacts, r: Reasoning) -> str:
                  f"{facts.lanes_right} to the right of the target's" if facts.lane_known
                  else f"lanes inferred from {LANE_WIDTH_M} m lane widths")
         road = f"Highway, one direction of travel; {lanes}."
+        if r.road_map is not None:
+            road += f" Map (lanelet network): {describe_map(r.road_map)}."
     else:
         road = ("Urban road network with junctions; lanes unknown, so lanes and paths are "
                 "judged from lateral offsets and headings.")
@@ -731,6 +778,15 @@ def _lateral_why(facts: SceneFacts, r: Reasoning, p: AnalyticParams) -> str:
         strength = "" if r.lateral_why == "lateral drift" else " (slight, and MOBIL finds it safe)"
         return (f"{r.lateral}: lateral speed {_sg(t.vx)} m/s toward the {r.lateral} "
                 f"lane{strength}, a lane change under way")
+    if r.lateral_why == "merging" and r.road_map is not None:
+        m = r.road_map
+        need = ("it is on an on-ramp" if m.on_ramp else "its lane ends ahead"
+                if m.lane_ends_m is not None else "its lane is an auxiliary lane")
+        return (f"{r.lateral}: {need} (map), and its lateral speed {_sg(t.vx)} m/s toward "
+                f"the {r.lateral} shows the merge under way")
+    if r.lateral_why == "no lane":
+        return (f"keep: lateral speed {_sg(t.vx)} m/s, but the map has no lane to the "
+                f"{'right' if t.vx > 0 else 'left'} of the target's: drift within the lane")
     if r.lateral_why == "mobil":
         o = r.options[0] if r.lateral == "left" else r.options[1]
         return (f"{r.lateral}: no drift yet, but MOBIL's incentive {_sg(o.incentive)} m/s^2 "
@@ -777,6 +833,8 @@ def annotation_text(facts: SceneFacts, r: Reasoning) -> str:
     scene = (f"{facts.road}, {who}, {traffic_level(facts)} traffic ({_f(facts.density)} "
              f"{facts.density_unit}); target {type_text(t.type)} at {_f(t.speed)} m/s, "
              f"{_sg(t.accel_mean, 1)} m/s^2.")
+    if r.road_map is not None:
+        scene += f" Map: {describe_map(r.road_map)}."
     if r.leader is not None:
         inter = (f"follows {agent_name(r.leader)}{' (cutting in)' if r.leader.cut_in else ''} "
                  f"at {_f(r.leader.gap)} m, {_sg(r.leader.vy - t.speed, 1)} m/s")
@@ -849,14 +907,20 @@ class AnalyticTeacher:
 
     name = "analytic"
 
-    def __init__(self, params: AnalyticParams | None = None):
+    def __init__(self, params: AnalyticParams | None = None, *, map_dir=None):
         self.params = params or AnalyticParams()
+        self.map_index = load_map_index(map_dir) if map_dir else None
         # The parameters are part of the version: other options, other annotations.
         digest = hashlib.sha256(repr(dataclasses.asdict(self.params)).encode()).hexdigest()
-        self.version = f"analytic-{VERSION}+{prompts().version}+params:{digest[:8]}"
+        self.version = (f"analytic-{VERSION}+{prompts().version}+params:{digest[:8]}"
+                        + ("+map" if self.map_index else ""))
+
+    def road_map(self, facts: SceneFacts) -> MapFacts | None:
+        return self.map_index.for_facts(facts) if self.map_index else None
 
     def annotate(self, facts: SceneFacts, *, cot: bool = True) -> DialogueResult:
-        r = reason(facts, self.params) if cot else reason_direct(facts, self.params)
+        r = (reason(facts, self.params, self.road_map(facts)) if cot
+             else reason_direct(facts, self.params))
         backend = _Scripted(self.name, self.version, answers(facts, r, self.params), cot)
         return run_dialogue(backend, facts, cot=cot)
 
@@ -867,10 +931,42 @@ class AnalyticTeacher:
             yield i, self.annotate(f, cot=cot)
 
 
-def make_analytic_teacher(**options) -> AnalyticTeacher:
-    """get_teacher("analytic", **options): options are AnalyticParams fields."""
-    unknown = sorted(set(options) - {f.name for f in dataclasses.fields(AnalyticParams)})
+def params_from_dict(d: dict, base: AnalyticParams | None = None) -> AnalyticParams:
+    """AnalyticParams from a dict of fields ("mobil" / "gaps" as dicts of their fields),
+    over `base` (the defaults); unknown names are an error naming the valid ones."""
+    base = base or AnalyticParams()
+    names = {f.name for f in dataclasses.fields(AnalyticParams)}
+    unknown = sorted(set(d) - names)
     if unknown:
         raise ValueError(f"unknown analytic teacher options {unknown}; choose from "
-                         f"{[f.name for f in dataclasses.fields(AnalyticParams)]}")
-    return AnalyticTeacher(AnalyticParams(**options))
+                         f"{sorted(names | {'params', 'map'})}")
+    kw = dict(d)
+    for key in ("mobil", "gaps"):
+        if isinstance(kw.get(key), dict):
+            kw[key] = dataclasses.replace(getattr(base, key), **kw[key])
+    for k, v in kw.items():  # JSON has no infinity: null stands for it
+        if v is None and isinstance(getattr(base, k), float):
+            kw[k] = math.inf
+    return dataclasses.replace(base, **kw)
+
+
+def load_params(path) -> dict:
+    """The fitted values of a calibration file (calibrate.py's JSON: its "params"), or a
+    plain JSON object of AnalyticParams fields."""
+    import json
+    from pathlib import Path
+
+    d = json.loads(Path(path).read_text())
+    return d["params"] if isinstance(d, dict) and "params" in d else d
+
+
+def make_analytic_teacher(**options) -> AnalyticTeacher:
+    """get_teacher("analytic", **options): options are AnalyticParams fields, plus
+    `params=FILE` (a calibration JSON, applied first; fields given beside it win) and
+    `map=DIR` (the prepared windows folder: map facts from its lanelet networks;
+    absent / False: the history-only teacher)."""
+    params_file = options.pop("params", None)
+    map_dir = options.pop("map", None)
+    fields = load_params(params_file) if params_file else {}
+    fields.update(options)
+    return AnalyticTeacher(params_from_dict(fields), map_dir=map_dir or None)
