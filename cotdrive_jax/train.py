@@ -85,6 +85,7 @@ log = logging.getLogger("cotdrive_jax.train")
 
 CONFIG_JSON = "config.json"
 METRICS_JSONL = "metrics.jsonl"
+MAPPED_READ_THREADS = 8  # grain read threads for a memory-mapped store (data.read_threads=-1)
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -360,10 +361,13 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     total_steps = int(tc.epochs) * steps_per_epoch
     if tc.get("max_steps", 0):
         total_steps = min(total_steps, int(tc.max_steps))
+    read_threads = int(config.data.get("read_threads", -1))
+    if read_threads < 0:
+        read_threads = 0 if config.data.get("in_memory", False) else MAPPED_READ_THREADS
     loader = pipeline.make_loader(source, batch_size=local_bs, shuffle=True, seed=config.seed,
                                   num_epochs=None, shard_index=pindex, shard_count=pcount,
                                   worker_count=config.data.worker_count,
-                                  prefetch=config.data.prefetch)
+                                  prefetch=config.data.prefetch, read_threads=read_threads)
     iterator = iter(loader)
 
     model = build_model(config.model, config.seed)
