@@ -256,6 +256,18 @@ def test_browser_shows_scene_modes_and_text(tmp_path):
             other.wait_for_timeout(500)
             assert other.locator(".view-where").inner_text() == \
                 page.locator(".view-where").inner_text()
+            # The static page browses in JavaScript alone.
+            static = write_static(Viewer(root / "windows", "test", text=root / "text"),
+                                  "test", [4, 5, 6], tmp_path / "page.html")
+            other.goto(static.as_uri() + "#window=5")
+            other.wait_for_function("() => Bokeh.documents.length > 0", timeout=30_000)
+            other.wait_for_timeout(300)
+            assert "test 5 of 12" in other.locator(".view-ids").inner_text()
+            other.locator(".view-next button").click()
+            other.wait_for_function("() => window.location.hash === '#window=6'",
+                                    timeout=10_000)
+            assert "test 6 of 12" in other.locator(".view-ids").inner_text()
+            assert "turn 1: background" in other.locator(".view-teacher").inner_text()
             browser.close()
     finally:
         proc.terminate()
