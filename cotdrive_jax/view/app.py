@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from pathlib import Path
 from urllib.parse import urlencode
 
@@ -30,6 +31,40 @@ from cotdrive_jax.view.page import Layout, window_payload
 
 log = logging.getLogger(__name__)
 ERROR_SAMPLE = 2048  # "worst N" ranks at most this many windows (spread over the filter)
+
+
+class ModelSlot:
+    """The workdir's model, built in a background thread (importing jax and restoring
+    take seconds): `ready`, then `handle` (model.ModelHandle) or `error` (one line)."""
+
+    def __init__(self, workdir: str | Path, config: dict, *, text=None,
+                 background: bool = True):
+        self.workdir, self.config, self.text = Path(workdir), config, text
+        self.handle = None
+        self.error: str | None = None
+        self._done = threading.Event()
+        if background:
+            threading.Thread(target=self._load, name="view-model", daemon=True).start()
+        else:
+            self._load()
+
+    def _load(self) -> None:
+        try:
+            from cotdrive_jax.view.model import ModelHandle  # jax: only with a workdir
+
+            self.handle = ModelHandle(self.workdir, self.config, text=self.text)
+        except Exception as e:  # shown on the page; the scene works without the model
+            log.exception("restoring %s", self.workdir)
+            self.error = f"--workdir {self.workdir}: cannot restore the model ({e})"
+        finally:
+            self._done.set()
+
+    @property
+    def ready(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._done.wait(timeout)
 
 
 class Viewer:
@@ -51,9 +86,7 @@ class Viewer:
         self.model = None
         if workdir is not None:
             config = view_data.check_workdir(workdir, first)
-            from cotdrive_jax.view.model import ModelHandle  # jax: only with a workdir
-
-            self.model = ModelHandle(workdir, config, text=text, background=background)
+            self.model = ModelSlot(workdir, config, text=text, background=background)
 
     def store(self, split: str) -> WindowStore:
         if split not in self._stores:
@@ -78,7 +111,7 @@ class Viewer:
         key = (split, use_model, hash(idx.tobytes()))
         if key not in self._errors:
             st = self.store(split)
-            self._errors[key] = (self.model.sample_errors(st, idx) if use_model
+            self._errors[key] = (self.model.handle.sample_errors(st, idx) if use_model
                                  else view_data.cv_errors(st, idx))
         return self._errors[key], "model" if use_model else "constant velocity"
 
@@ -96,15 +129,15 @@ class Viewer:
             elif self.model.error:
                 notes.append(self.model.error)
             else:
-                traj, prob = self.model.predict(st, [index], rows)
+                handle = self.model.handle
+                traj, prob = handle.predict(st, [index], rows)
                 best = traj[0, int(prob[0].argmax()), :, :2]
                 errors["model"] = view_data.window_errors(best[None], rows["fut"],
                                                           rows["fut_valid"], steps)
                 modes = {"traj": traj[0], "prob": prob[0],
-                         "names": self.model.mode_names(traj.shape[1])}
-                notes.append(f"model: {self.model.workdir} ({self.model.info.get('checkpoint')}"
-                             f" checkpoint, step {self.model.info.get('step')}); "
-                             f"{self.model.note}")
+                         "names": handle.mode_names(traj.shape[1])}
+                notes.append(f"model: {handle.workdir} ({handle.info.get('checkpoint')}"
+                             f" checkpoint, step {handle.info.get('step')}); {handle.note}")
         texts = {}
         for flag in ("--text", "--student"):
             ti = self.text_index(flag, split)

@@ -1,8 +1,9 @@
 """A training workdir's forecaster, run on the windows the viewer shows.
 
-`ModelHandle(workdir, ...)` restores the best checkpoint (evaluate.restore_model) in a
-background thread, so the page opens at once and the modes appear when it is ready;
-`predict(rows)` gives every mode's trajectory and probability. The language input is the
+`ModelHandle(workdir, ...)` restores the best checkpoint (evaluate.restore_model; the
+viewer builds it in a background thread, app.ModelSlot, so the page opens at once and
+the modes appear when it is ready); `predict(rows)` gives every mode's trajectory and
+probability. The language input is the
 run's own kind of features: those of --text where it has the run's feature slug, else
 those of the run's data.text folder when that annotates the same windows, else none (the
 page says so). `sample_errors` scores the most probable mode of a bounded sample of
@@ -14,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import threading
 from pathlib import Path
 
 import jax
@@ -34,49 +34,26 @@ ERROR_BATCH = 128
 
 
 class ModelHandle:
-    def __init__(self, workdir: str | Path, config: dict, *, text: str | Path | None = None,
-                 background: bool = True):
+    def __init__(self, workdir: str | Path, config: dict, *, text: str | Path | None = None):
         self.workdir, self.config = Path(workdir), config
         self.text = None if text is None else Path(text)
-        self.error: str | None = None
         self.note = ""
-        self.info: dict = {}
-        self._ready = threading.Event()
         self._tables: dict[tuple[str, str], np.ndarray | None] = {}
-        if background:
-            threading.Thread(target=self._load, name="view-model", daemon=True).start()
-        else:
-            self._load()
+        config, graphdef, params, rest, info = restore_model(self.workdir)
+        self.info = info
+        self.num_lon = int(config.model.num_lon)
+        self.text_dim = int(config.model.text_dim)
+        self.slug = config.data.get("feature_slug", "") or None
+        self.source = config.language.get("source", "teacher")
+        params, rest = jax.device_get((params, rest))
+        self._params, self._rest = params, rest
 
-    @property
-    def ready(self) -> bool:
-        return self._ready.is_set()
+        @jax.jit
+        def forward(p, r, batch):
+            out = nnx.merge(graphdef, p, r)(batch)
+            return out["traj"], jax.nn.softmax(out["mode_log_prob"], axis=-1)
 
-    def wait(self, timeout: float | None = None) -> bool:
-        return self._ready.wait(timeout)
-
-    def _load(self) -> None:
-        try:
-            config, graphdef, params, rest, info = restore_model(self.workdir)
-            self.info = info
-            self.num_lon = int(config.model.num_lon)
-            self.text_dim = int(config.model.text_dim)
-            self.slug = config.data.get("feature_slug", "") or None
-            self.source = config.language.get("source", "teacher")
-            params, rest = jax.device_get((params, rest))
-            self._params, self._rest = params, rest
-
-            @jax.jit
-            def forward(p, r, batch):
-                out = nnx.merge(graphdef, p, r)(batch)
-                return out["traj"], jax.nn.softmax(out["mode_log_prob"], axis=-1)
-
-            self._forward = forward
-        except Exception as e:  # shown on the page; the scene works without the model
-            log.exception("loading %s", self.workdir)
-            self.error = f"--workdir {self.workdir}: cannot restore the model ({e})"
-        finally:
-            self._ready.set()
+        self._forward = forward
 
     def mode_names(self, num_modes: int) -> list[str]:
         if num_modes == 1:

@@ -219,7 +219,9 @@ def info_html(window, *, split, index, meta, task, total, modes, errors, notes) 
             ("frame", _item(window, "frame")), ("t0", f"{_item(window, 't0', 0.0):.2f} s"),
             ("target", kind), ("agents", int(np.sum(window["agent_valid"]))),
             ("lateral", lat), ("longitudinal", lon)]
-    out = ['<table class="view-ids">'] + [
+    out = ["<style>.view-ids th,.view-errors th{text-align:right;padding:1px 6px}"
+           ".view-ids td,.view-errors td{padding:1px 6px}.view-errors td{text-align:right}"
+           "</style>", '<table class="view-ids">'] + [
         f'<tr><th>{e(str(k))}</th><td class="view-{e(str(k))}">{e(str(v))}</td></tr>'
         for k, v in rows] + ["</table>"]
     if errors:
