@@ -1,7 +1,8 @@
 """Fit the analytic teacher's thresholds and driver-model parameters on a train split.
 
     python -m cotdrive_jax.text.calibrate --windows DIR --out calib.json
-        [--split train] [--limit 3000] [--passes 1] [--no-map] [--eval-split test]
+        [--split train] [--limit 3000] [--passes 1] [--refine] [--no-map]
+        [--eval-split test]
 
 Search (documented in docs/teacher_calibration.md): coordinate descent from the current
 defaults over a fixed grid per parameter (GRID below: lane-change intent from lateral
@@ -69,6 +70,15 @@ GRID: dict[str, tuple] = {
     "future_cv": (False, True),
     "cv_correction": (0.5, 1.0),
     "drift_tau_s": (0.5, 1.0, 2.0, 4.0),
+}
+# `--refine`: one more sweep after the passes, past the edges GRID's fit ran into (the
+# acceleration hand-over, IDM's acceleration, the lateral drift) and the Future's base.
+REFINE: dict[str, tuple] = {
+    "accel_tau_s": (1.0, 2.0, 3.0),
+    "future_cv": (False, True),
+    "cv_correction": (0.5, 1.0, 1.5),
+    "idm_accel_scale": (0.25, 0.5),
+    "drift_tau_s": (0.25, 0.5, 1.0),
 }
 
 
@@ -177,6 +187,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=3000, help="windows spread over the split "
                     "(0: all)")
     ap.add_argument("--passes", type=int, default=1)
+    ap.add_argument("--refine", action="store_true", help="then one sweep of REFINE")
     ap.add_argument("--no-map", action="store_true", help="fit the history-only teacher")
     ap.add_argument("--eval-split", default=None, help="also report this split (e.g. test)")
     args = ap.parse_args(argv)
@@ -185,9 +196,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     problem = Problem(args.windows, args.split, limit, not args.no_map)
     start = an.AnalyticParams()
     fitted, trace = search(problem, start, passes=args.passes)
+    if args.refine:
+        fitted, more = search(problem, fitted, grid=REFINE)
+        trace += [{**t, "refine": True} for t in more]
     out = {"windows": str(args.windows), "split": args.split, "limit": limit,
            "map": not args.no_map, "passes": args.passes,
            "grid": {k: [_jsonable(v) for v in vs] for k, vs in GRID.items()},
+           "refine": ({k: [_jsonable(v) for v in vs] for k, vs in REFINE.items()}
+                      if args.refine else None),
            "score": "kappa_lat + kappa_lon + 0.5 * (1 - mean(teacher/cv RMSE at 1 s, 3 s))",
            "params": params_dict(fitted), "default_params": params_dict(start),
            "fit": {"default": problem.evaluate(start), "fitted": problem.evaluate(fitted)},

@@ -53,7 +53,7 @@ from cotdrive_jax.text.facts import (
 )
 from cotdrive_jax.text.map_facts import MapFacts, describe_map, load_map_index
 
-VERSION = "4"  # bump when the reasoning or its wording changes (part of teacher.version)
+VERSION = "5"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
 MAX_LISTED = 6  # agents named in an answer's lists (most urgent first); the rest counted
 
