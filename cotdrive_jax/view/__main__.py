@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     except OSError as e:  # e.g. the port is taken
         print(f"view: error: {e.strerror or e} ({args.address}:{args.port})", file=sys.stderr)
         raise SystemExit(2) from None
-    print(f"http://{args.address}:{args.port}/{query}  (ready in "
+    print(f"http://{args.address}:{args.port}/{query}  (store opened and server started in "
           f"{time.perf_counter() - t0:.1f} s; Ctrl-C stops)", flush=True)
     try:
         server.io_loop.start()

@@ -49,7 +49,8 @@ TYPE_COLOURS = {AgentType.UNKNOWN: TAB["gray"], AgentType.CAR: TAB["blue"],
                 AgentType.PEDESTRIAN: TAB["pink"]}
 TARGET = TAB["red"]
 MODE_COLOUR, BEST_COLOUR = "#6a3d9a", TAB["orange"]
-FRAME_W, FRAME_H = 860, 320  # plot frame in pixels (equal metres per pixel both ways)
+FRAME_W, FRAME_H = 860, 320  # plot frame in pixels
+MAX_STRETCH = 5.0  # highway: the lateral axis drawn at most this many times the forward
 SOURCES = ("lanes", "boxes", "hist", "hist_pts", "fut", "fut_pts", "modes", "best", "cv",
            "teacher_pts", "student_pts")
 _EMPTY = {"lanes": ("xs", "ys"), "boxes": ("xs", "ys", "fill", "line", "alpha", "label"),
@@ -176,11 +177,14 @@ def window_payload(window: dict[str, np.ndarray], *, split: str, index: int,
     pts = np.concatenate([np.asarray(e, np.float64).reshape(-1, 2) for e in extent])
     fwd_lo, fwd_hi = pts[:, 1].min() - 10.0, pts[:, 1].max() + 10.0
     left_lo, left_hi = (-pts[:, 0]).min() - 6.0, (-pts[:, 0]).max() + 6.0
-    # Equal metres per pixel: widen the narrower axis around its centre.
-    scale = max((fwd_hi - fwd_lo) / FRAME_W, (left_hi - left_lo) / FRAME_H)
+    # Equal metres per pixel (urban), or on a highway (150 m ahead, a few lanes wide) the
+    # lateral axis stretched up to MAX_STRETCH times; the narrower axis is widened.
+    sx, sy = (fwd_hi - fwd_lo) / FRAME_W, max(left_hi - left_lo, 16.0) / FRAME_H
+    stretch = max(1.0, min(sx / sy, MAX_STRETCH)) if task.highway else 1.0
+    sx, sy = max(sx, sy * stretch), max(sy, sx / stretch)
     cx, cy = (fwd_lo + fwd_hi) / 2, (left_lo + left_hi) / 2
-    rng = [cx - scale * FRAME_W / 2, cx + scale * FRAME_W / 2,
-           cy - scale * FRAME_H / 2, cy + scale * FRAME_H / 2]
+    rng = [cx - sx * FRAME_W / 2, cx + sx * FRAME_W / 2,
+           cy - sy * FRAME_H / 2, cy + sy * FRAME_H / 2]
 
     if "recording" in window:
         origin = np.asarray(window["origin"], np.float64)
@@ -196,7 +200,9 @@ def window_payload(window: dict[str, np.ndarray], *, split: str, index: int,
     return {"id": int(index), "split": split, "sources": src,
             "range": [round(v, 3) for v in rng],
             "info": info_html(window, split=split, index=index, meta=meta, task=task,
-                              total=total, modes=modes, errors=errors, notes=notes),
+                              total=total, modes=modes, errors=errors,
+                              notes=(*notes, f"lateral axis stretched x{stretch:.1f}")
+                              if stretch > 1.05 else notes),
             "text": text_html(teacher, student)}
 
 
