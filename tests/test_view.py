@@ -142,6 +142,45 @@ def test_static_page_is_self_contained(untrained, tmp_path):
     assert "student:fake" in page
 
 
+def test_session_browses_filters_and_names_the_view_in_the_url(untrained):
+    from bokeh.document import Document
+
+    from cotdrive_jax.view.app import Session
+
+    viewer = Viewer(untrained / "windows", "test", text=untrained / "text")
+    lat = store.load_split(untrained / "windows", "test", mmap=False)["lat"]
+    s = Session(viewer, Document(), {"split": [b"test"], "id": [b"4"]})
+    assert s.current == 4 and s.layout.link.text == "?split=test&id=4"
+    s.step(+1)
+    s.step(-1)
+    s.step(-1)
+    assert s.current == 3 and s.layout.window_id.value == "3"
+    s._on_id("value", "3", "9")
+    assert s.current == 9 and "id=9" in s.layout.link.text
+    s._on_id("value", "9", "999")  # out of range: stays, says so
+    assert s.current == 9 and "out of range" in s.layout.status.text
+    s._on_filter("lat", "left")
+    left = list(np.flatnonzero(lat == 1))
+    assert len(left) >= 2, "the fixture needs two left windows"
+    here = 9 if 9 in left else left[0]  # stays where it matches, else the first match
+    assert s.current == here and "lat=left" in s.layout.link.text
+    s.step(+1)
+    assert s.current == left[min(left.index(here) + 1, len(left) - 1)]
+    s._on_filter("lat", "any")
+    s._on_worst(3)
+    cv = view_data.cv_errors(viewer.store("test"), np.arange(COUNTS["test"]))
+    worst = np.argsort(-cv, kind="stable")[:3]
+    assert s.current == worst[0] and "worst=3" in s.layout.link.text
+    s.step(+1)
+    assert s.current == worst[1]
+    assert "worst 3 by constant velocity ADE over all 12 windows" in s.layout.status.text
+    # The URL's query restores the same view in a new session.
+    q = {k: [v.encode()] for k, v in (kv.split("=") for kv in
+                                      s.layout.link.text[1:].split("&"))}
+    again = Session(viewer, Document(), q)
+    assert again.current == s.current and again.layout.status.text == s.layout.status.text
+
+
 # ---------------------------------------------------------------------------- errors
 def test_folder_errors_are_one_line(untrained, tmp_path, capsys):
     w, t = str(untrained / "windows"), str(untrained / "text")

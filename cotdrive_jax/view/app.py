@@ -38,8 +38,9 @@ class ModelSlot:
     take seconds): `ready`, then `handle` (model.ModelHandle) or `error` (one line)."""
 
     def __init__(self, workdir: str | Path, config: dict, *, text=None,
-                 background: bool = True):
+                 background: bool = True, warm: WindowStore | None = None):
         self.workdir, self.config, self.text = Path(workdir), config, text
+        self.warm = warm
         self.handle = None
         self.error: str | None = None
         self._done = threading.Event()
@@ -52,7 +53,10 @@ class ModelSlot:
         try:
             from cotdrive_jax.view.model import ModelHandle  # jax: only with a workdir
 
-            self.handle = ModelHandle(self.workdir, self.config, text=self.text)
+            handle = ModelHandle(self.workdir, self.config, text=self.text)
+            if self.warm is not None and len(self.warm):
+                handle.predict(self.warm, [0])  # compile here, not in the page's thread
+            self.handle = handle
         except Exception as e:  # shown on the page; the scene works without the model
             log.exception("restoring %s", self.workdir)
             self.error = f"--workdir {self.workdir}: cannot restore the model ({e})"
@@ -86,7 +90,8 @@ class Viewer:
         self.model = None
         if workdir is not None:
             config = view_data.check_workdir(workdir, first)
-            self.model = ModelSlot(workdir, config, text=text, background=background)
+            self.model = ModelSlot(workdir, config, text=text, background=background,
+                                   warm=first)
 
     def store(self, split: str) -> WindowStore:
         if split not in self._stores:
