@@ -190,7 +190,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     task = store.task_from_meta(store.load_meta(args.windows))
     arrays = store.load_split(args.windows, args.split)
-    teacher = get_teacher(args.teacher, **parse_options(args.option))
+    from cotdrive_jax.text.teachers.analytic import with_default_map
+
+    # The analytic teacher gets map=<--windows> where the windows have a lanelet map
+    # (CommonRoad), as in build_dataset; --option map=False: the history-only teacher.
+    teacher = get_teacher(args.teacher, **with_default_map(
+        args.teacher, parse_options(args.option), args.windows))
     indices = spread_indices(len(arrays["lat"]), args.limit)
     report = evaluate_teacher(teacher, arrays, task, indices, cot=not args.no_cot)
     report.update(windows_dir=str(args.windows), split=args.split)

@@ -30,6 +30,11 @@ on; bad windows and an endpoint that stays down stop it instead, losing nothing 
 The openai teacher's answer cache defaults to OUT.answers.jsonl beside OUT, so paid
 answers survive --force and a killed run asks nothing twice.
 
+The analytic teacher gets map context by default where the windows have a lanelet map
+(a CommonRoad source, meta.json `source`): `--option map=<--windows>` is added unless a
+`map` option is given; `--option map=False` is the history-only teacher (to attribute the
+map's gain). Map-less sources (highD / SUMO, NGSIM csv, ApolloScape) are unchanged.
+
 At full size (docs/text_at_scale.md): `--shard K/N` annotates windows K::N of each split
 into OUT/shards/{split}.K-of-N.jsonl (resumable on its own, as above); the shard that
 finishes last merges the shards streaming (round-robin by `index`) into OUT/{split}.jsonl,
@@ -77,6 +82,7 @@ from cotdrive_jax.text.facts import facts_from_split
 from cotdrive_jax.text.jsonl import count_lines, iter_jsonl
 from cotdrive_jax.text.split_writer import FEATURES_DIR, SplitWriter, prepare_out
 from cotdrive_jax.text.teachers import get_teacher, parse_options
+from cotdrive_jax.text.teachers.analytic import with_default_map
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +326,8 @@ def build_text_dataset(*, windows: str | Path, out: str | Path, teacher_name: st
     wmeta = store.load_meta(windows)
     task = store.task_from_meta(wmeta)
     check_replaceable(out)
-    options = dict(teacher_options or {})
+    # Map context on by default where the windows have a lanelet map (map=False: without).
+    options = with_default_map(teacher_name, dict(teacher_options or {}), windows)
     if teacher_name == "openai":  # paid answers are always kept, beside OUT by default
         options.setdefault("cache_path", str(out.with_name(f"{out.name}.answers.jsonl")))
     keep = {OUTPUT_MARKER, FEATURES_DIR}

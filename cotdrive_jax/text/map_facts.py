@@ -33,6 +33,7 @@ import numpy as np
 from cotdrive_jax.data.readers.lanelets import LaneContext, RoadNetwork, parse_lanelets
 
 SPLITS = ("train", "val", "test")
+MAP_SOURCES = ("commonroad",)  # prepare sources whose recordings carry a lanelet network
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +165,28 @@ def load_map_index(windows_dir: str | Path) -> MapIndex:
         raise ValueError(f"map={str(windows_dir)!r}: not a prepared windows folder (no "
                          f"meta.json there)")
     return MapIndex(d)
+
+
+def windows_have_map(windows_dir: str | Path) -> bool:
+    """Whether a prepared windows folder came from a source with a lanelet network (its
+    meta.json `source`), i.e. whether `map=DIR` can give its windows map facts."""
+    from cotdrive_jax.data import store
+
+    try:
+        meta = store.load_meta(windows_dir)
+    except (FileNotFoundError, ValueError):
+        return False
+    source = meta.get("source") or meta.get("request", {}).get("source")
+    return source in MAP_SOURCES
+
+
+def map_disabled(value) -> bool:
+    """`map=` values meaning the history-only teacher (False / None, or their spelling as
+    a `--option` string: "False", "false", "none", "no", "off", "0", "")."""
+    if value is None or value is False:
+        return True
+    return isinstance(value, str) and value.strip().lower() in (
+        "false", "none", "null", "no", "off", "0", "")
 
 
 def describe_map(m: MapFacts) -> str:

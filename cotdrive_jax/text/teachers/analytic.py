@@ -51,7 +51,13 @@ from cotdrive_jax.text.facts import (
     traffic_level,
     type_text,
 )
-from cotdrive_jax.text.map_facts import MapFacts, describe_map, load_map_index
+from cotdrive_jax.text.map_facts import (
+    MapFacts,
+    describe_map,
+    load_map_index,
+    map_disabled,
+    windows_have_map,
+)
 
 VERSION = "5"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
@@ -964,9 +970,24 @@ def make_analytic_teacher(**options) -> AnalyticTeacher:
     """get_teacher("analytic", **options): options are AnalyticParams fields, plus
     `params=FILE` (a calibration JSON, applied first; fields given beside it win) and
     `map=DIR` (the prepared windows folder: map facts from its lanelet networks;
-    absent / False: the history-only teacher)."""
+    absent / False (also the string "False"): the history-only teacher). build_dataset
+    and agreement add `map=` their --windows folder by default (`with_default_map`)."""
     params_file = options.pop("params", None)
     map_dir = options.pop("map", None)
     fields = load_params(params_file) if params_file else {}
     fields.update(options)
-    return AnalyticTeacher(params_from_dict(fields), map_dir=map_dir or None)
+    return AnalyticTeacher(params_from_dict(fields),
+                           map_dir=None if map_disabled(map_dir) else map_dir)
+
+
+def with_default_map(teacher_name: str, options: dict, windows) -> dict:
+    """The analytic teacher's options with `map=<windows>` added where none is given and
+    the windows came from a source with a lanelet network (CommonRoad; meta.json
+    `source`): map context on by default where there is a map. `map=False` keeps the
+    history-only teacher; other teachers and map-less sources (highD, SUMO, NGSIM csv,
+    ApolloScape) are left as they are."""
+    if teacher_name != "analytic" or "map" in options or not windows_have_map(windows):
+        return dict(options)
+    from pathlib import Path
+
+    return {**options, "map": str(Path(windows).resolve())}
