@@ -121,3 +121,67 @@ def test_calibration_search_improves_its_score_and_writes_params(windows, tmp_pa
     assert problem.evaluate(fitted)["score"] == trace[-1]["score"]
     d = calibrate.params_dict(fitted)
     assert json.loads(json.dumps(d))["seen_change_max_s"] is None  # inf as null
+
+
+def test_joint_objective_penalises_the_second_folders_lateral_shortfall(windows, tmp_path):
+    split = _split(windows)
+    one = calibrate.Problem(windows, split, None, True)
+    p = AnalyticParams()
+    e = one.evaluate(p)
+    lat = e["lateral"]["kappa"]
+    above = calibrate.Joint(one, [one], lat_floor=lat - 0.1, penalty=10.0).evaluate(p)
+    assert above["score"] == e["score"] and above["also_lat_kappa"] == [round(lat, 4)]
+    below = calibrate.Joint(one, [one], lat_floor=lat + 0.1, penalty=10.0).evaluate(p)
+    assert below["score"] == pytest.approx(e["score"] - 1.0, abs=2e-4)
+    # The search starts from START, whatever the defaults are.
+    assert calibrate.params_dict(calibrate.start_params()) == calibrate._jsonable(
+        calibrate.START)
+
+
+def test_calibrate_cli_with_a_second_folder_writes_both_evaluations(windows, tmp_path,
+                                                                    monkeypatch):
+    out = tmp_path / "calib.json"
+    split = _split(windows)
+    monkeypatch.setattr(calibrate, "GRID", {"lane_cue_mps": (0.2, 0.8)})
+    assert calibrate.main(["--windows", str(windows), "--also", str(windows), "--out",
+                           str(out), "--split", split, "--limit", "0",
+                           "--eval-split", split]) == 0
+    d = json.loads(out.read_text())
+    assert d["also"] == [str(windows)] and d["also_lat_floor"] == 0.72
+    assert len(d["eval"]["folders"]) == 2 and "also" in d["fit"]["fitted"]
+    assert d["start_params"] == calibrate.params_dict(calibrate.start_params())
+
+
+def test_map_is_on_by_default_where_the_windows_have_a_lanelet_map(windows, tmp_path):
+    from cotdrive_jax.text import agreement
+    from cotdrive_jax.text import build_dataset as bd
+    from cotdrive_jax.text.jsonl import read_jsonl
+    from cotdrive_jax.text.teachers.analytic import with_default_map
+    from tests.window_fixtures import small_task, write_prepared
+
+    assert with_default_map("analytic", {}, windows)["map"] == str(windows.resolve())
+    assert with_default_map("analytic", {"map": False}, windows) == {"map": False}
+    assert with_default_map("openai", {}, windows) == {}
+    plain = write_prepared(tmp_path / "plain", small_task("highway"), {"test": 3}, seed=1)
+    assert with_default_map("analytic", {"x": 1}, plain) == {"x": 1}  # no lanelet map
+    assert not get_teacher("analytic", map="False").version.endswith("+map")
+
+    split = _split(windows)
+    default = bd.build_text_dataset(windows=windows, out=tmp_path / "t1", limit=3,
+                                    splits=(split,), progress=False)
+    off = bd.build_text_dataset(windows=windows, out=tmp_path / "t2", limit=3,
+                                splits=(split,), progress=False,
+                                teacher_options={"map": "False"})
+    assert default["request"]["teacher_version"].endswith("+map")
+    assert default["request"]["teacher_options"]["map"] == str(windows.resolve())
+    assert not off["request"]["teacher_version"].endswith("+map")
+    on_recs = read_jsonl(tmp_path / "t1" / f"{split}.jsonl")
+    off_recs = read_jsonl(tmp_path / "t2" / f"{split}.jsonl")
+    assert all("Map: " in r["annotation"] for r in on_recs)
+    assert not any("Map: " in r["annotation"] for r in off_recs)
+
+    for opts, tag in (([], True), (["--option", "map=False"], False)):
+        js = tmp_path / f"agree{tag}.json"
+        agreement.main(["--windows", str(windows), "--split", split, "--limit", "3",
+                        "--json", str(js), *opts])
+        assert json.loads(js.read_text())["teacher_version"].endswith("+map") is tag
