@@ -109,6 +109,8 @@ def test_store_stays_memory_mapped_and_filters_read_label_columns(untrained):
     assert st.select() is None
     with pytest.raises(ValueError, match="lat filter 'sideways'"):
         st.select(lat="sideways")
+    assert view_data.windows_fingerprint(st.root) == bd.windows_fingerprint(st.root)
+    assert view_data.window_id(st.arrays, 3) == bd.window_id(st.arrays, 3)
     np.testing.assert_array_equal(view_data.sample_indices(None, 10, 4), [0, 3, 6, 9])
     np.testing.assert_array_equal(view_data.sample_indices(np.array([2, 5]), 10, 4), [2, 5])
 

@@ -15,6 +15,7 @@ Every problem with a folder is a `ViewError`: one line naming the folder and why
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -26,12 +27,25 @@ from cotdrive_jax.baselines import constant_velocity
 from cotdrive_jax.data import store
 from cotdrive_jax.data import tasks as tasks_lib
 from cotdrive_jax.data.tracks import AgentType
-from cotdrive_jax.text.build_dataset import window_id, windows_fingerprint
 
 ANY = "any"
 AGENT_TYPES = tuple(t.name.lower() for t in AgentType)
 _INDEX = re.compile(rb'"index"\s*:\s*(\d+)')
 _BLOCK = 1 << 16  # bisect until the range is this small, then read lines in order
+
+
+def windows_fingerprint(root: str | Path) -> str:
+    """text.build_dataset.windows_fingerprint (a hash of the windows' meta.json, recorded
+    in every text dataset's meta.json), without importing build_dataset: its teacher
+    imports pandas, half a second of the viewer's start (tests/test_view.py checks the
+    two agree)."""
+    return hashlib.sha256((Path(root) / "meta.json").read_bytes()).hexdigest()[:16]
+
+
+def window_id(arrays: dict[str, np.ndarray], i: int) -> str:
+    """text.build_dataset.window_id: "r<recording>-a<agent>-f<frame>" (a record's id)."""
+    rec, agent, frame = (int(arrays[k][i]) for k in ("recording", "agent_id", "frame"))
+    return f"r{rec}-a{agent}-f{frame}"
 
 
 class ViewError(Exception):

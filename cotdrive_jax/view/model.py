@@ -24,9 +24,13 @@ from flax import nnx
 from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
 from cotdrive_jax.evaluate import restore_model
-from cotdrive_jax.text.build_dataset import windows_fingerprint
 from cotdrive_jax.text.features import load_features
-from cotdrive_jax.view.data import WindowStore, horizon_steps, window_errors
+from cotdrive_jax.view.data import (
+    WindowStore,
+    horizon_steps,
+    window_errors,
+    windows_fingerprint,
+)
 
 log = logging.getLogger(__name__)
 VIEW_BATCH = 1
