@@ -24,6 +24,9 @@ Stages per size:
 - `train`: `configs/sumo_highway.py` without language input, the first
   `--train-steps` steps from the memory-mapped store (and, at the smallest size only,
   `train_in_memory`: the same with `data.in_memory=True`, the in-memory baseline);
+- `loader`: the training loader alone (bench/loader_rate.py), windows/s it delivers
+  memory-mapped with 0 and 8 read threads (and in memory at the smallest size): what
+  the data side can feed, apart from the model's step and the machine's other load;
 - `evaluate`: the test split, streamed batch by batch, model and constant velocity.
 Targets (issue 15): training peak RssAnon < 3 GB at every size and flat between sizes
 (within 20%); prepare of 6M windows < 15 min on 2 cores; training samples/s at the
@@ -152,6 +155,13 @@ def main(argv=None) -> None:
     p.add_argument("--per-recording", type=int, default=None,
                    help="windows per recording (default: measured on recording 1)")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "scale.json"))
+    p.add_argument("--stages", default="prepare,text,train,loader,evaluate",
+                   help="stages to run (comma-separated); a size whose windows are "
+                        "missing is prepared anyway")
+    p.add_argument("--update", action="store_true",
+                   help="keep the other stages' figures of --out, replace these")
+    p.add_argument("--clean", action="store_true",
+                   help="delete each size's outputs once measured (6M windows: ~35 GB)")
     args = p.parse_args(argv)
     sizes = sorted(args.windows or [500_000])
     work = Path(args.work)
@@ -165,28 +175,32 @@ def main(argv=None) -> None:
                       str(work / "probe"), "--no-tfds"], work / "probe.log")
         meta = json.loads((work / "probe" / "meta.json").read_text())
         per = sum(meta["counts"].values())
+    stages = set(args.stages.split(","))
+    old = json.loads(Path(args.out).read_text()) if args.update else {}
     results = {"machine": machine(), "minutes_per_recording": MINUTES,
                "data": "distinct SUMO highway recordings, both carriageways, highD files",
                "windows_per_recording": per, "train_steps": args.train_steps,
                "text_windows_per_split": args.text_windows,
-               "encode_windows_per_split": args.encode_windows, "sizes": {}}
+               "encode_windows_per_split": args.encode_windows, "sizes": dict(old.get("sizes", {}))}
     for size in sizes:
         k = max(1, -(-size // per))
         scenes = subset(generate(work, k), k, work / f"src_{size}")
         prepared = work / f"windows_{size}"
-        row: dict = {"recordings": k}
-        row["prepare"] = run_measured(
-            [sys.executable, "-m", "cotdrive_jax.data.prepare", "--source", "highd",
-             "--path", str(scenes), "--task", "highway", "--out", str(prepared), "--force"],
-            work / f"prepare_{size}.log")
+        row: dict = {**old.get("sizes", {}).get(str(size), {}), "recordings": k}
+        if "prepare" in stages or not (prepared / "meta.json").exists():
+            row["prepare"] = run_measured(
+                [sys.executable, "-m", "cotdrive_jax.data.prepare", "--source", "highd",
+                 "--path", str(scenes), "--task", "highway", "--out", str(prepared),
+                 "--force"], work / f"prepare_{size}.log")
         meta = json.loads((prepared / "meta.json").read_text())
         row["windows"] = meta["counts"]
         row["leakage"] = meta["leakage"]
         row["disk_bytes"] = sum(f.stat().st_size for f in prepared.rglob("*") if f.is_file())
-        row.update(text_stages(prepared, work / f"text_{size}", args.text_windows,
-                               args.encode_windows, work))
+        if "text" in stages:
+            row.update(text_stages(prepared, work / f"text_{size}", args.text_windows,
+                                   args.encode_windows, work))
         for name, extra in (("train", []), ("train_in_memory", ["--config.data.in_memory=True"])):
-            if name == "train_in_memory" and size != sizes[0]:
+            if "train" not in stages or (name == "train_in_memory" and size != sizes[0]):
                 continue
             train_dir = work / f"{name}_{size}"
             shutil.rmtree(train_dir, ignore_errors=True)
@@ -199,15 +213,22 @@ def main(argv=None) -> None:
             summary = json.loads((train_dir / "summary.json").read_text())
             row[name]["samples_per_s"] = summary.get("samples_per_s")
             row[name]["steps"] = summary.get("steps")
-        row["evaluate"] = run_measured(
-            [sys.executable, "-m", "cotdrive_jax.evaluate", "--workdir",
-             str(work / f"train_{size}"), "--figures", "0"], work / f"evaluate_{size}.log")
-        report = json.loads((work / f"train_{size}" / "eval" / "test.json").read_text())
-        row["evaluate"]["windows"] = report["windows"]
-        row["evaluate"]["windows_per_s"] = round(report["windows"] / report["seconds"], 1)
-        row["evaluate"]["rmse_avg"] = report["model"].get("rmse_avg")
+        if "loader" in stages:
+            row["loader"] = loader_rates(prepared, work, size, size == sizes[0])
+        if "evaluate" in stages:
+            row["evaluate"] = run_measured(
+                [sys.executable, "-m", "cotdrive_jax.evaluate", "--workdir",
+                 str(work / f"train_{size}"), "--figures", "0"], work / f"evaluate_{size}.log")
+            report = json.loads((work / f"train_{size}" / "eval" / "test.json").read_text())
+            row["evaluate"]["windows"] = report["windows"]
+            row["evaluate"]["windows_per_s"] = round(report["windows"] / report["seconds"], 1)
+            row["evaluate"]["rmse_avg"] = report["model"].get("rmse_avg")
         results["sizes"][str(size)] = row
         results["targets"] = targets(results)
+        if args.clean:
+            for d in work.glob(f"*_{size}*"):
+                if d.is_dir() and not d.name.startswith("src_"):
+                    shutil.rmtree(d)
         write_json(args.out, results)
         print(table(results))
     print(table(results))
@@ -232,6 +253,23 @@ def text_stages(prepared: Path, out: Path, limit: int, encode: int, work: Path) 
              "--no-progress"], work / f"{folder.name}_features.log")
         row["features"]["texts"] = records
     return row
+
+
+def loader_rates(prepared: Path, work: Path, size: int, in_memory: bool) -> dict:
+    """bench/loader_rate.py: the loader alone, memory-mapped with 0 and 8 read threads
+    (and in memory at the smallest size)."""
+    out = {}
+    runs = [("mapped_0_threads", ["--read-threads", "0"]),
+            ("mapped_8_threads", ["--read-threads", "8"])]
+    if in_memory:
+        runs.append(("in_memory", ["--in-memory"]))
+    for name, extra in runs:
+        log = work / f"loader_{name}_{size}.log"
+        stage = run_measured([sys.executable, str(ROOT / "bench" / "loader_rate.py"),
+                              "--windows", str(prepared), *extra], log)
+        stage.update(json.loads(log.read_text().strip().splitlines()[-1]))
+        out[name] = stage
+    return out
 
 
 def targets(results: dict) -> dict:
