@@ -279,6 +279,9 @@ def text_html(teacher: dict | None, student: dict | None) -> str:
             parts.append("<p><i>single-turn annotation (no chain of thought)</i></p>")
         parts.append(f'<h4>Final annotation</h4><pre class="view-annotation">'
                      f'{e(teacher.get("annotation", ""))}</pre>')
+        if teacher.get("prompt"):
+            parts.append(f"<details><summary>the student's prompt (scene facts)</summary>"
+                         f"<pre>{e(teacher['prompt'])}</pre></details>")
         cols.append(f'<div class="view-teacher">{"".join(parts)}</div>')
     else:
         cols.append('<div class="view-teacher"><i>no teacher record for this window</i></div>')
