@@ -300,7 +300,7 @@ class Session:
         lay = self.layout
         try:
             payload = self.v.payload(self.split, self.current)
-        except ViewError as e:
+        except (ViewError, IndexError) as e:  # a mismatched record, an empty split
             lay.status.text = f"<b>{e}</b>"
             return
         lay.show(payload)
