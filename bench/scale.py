@@ -160,9 +160,18 @@ def main(argv=None) -> None:
                         "missing is prepared anyway")
     p.add_argument("--update", action="store_true",
                    help="keep the other stages' figures of --out, replace these")
+    p.add_argument("--readme", action="store_true", help="write the table into README.md")
+    p.add_argument("--table-only", action="store_true",
+                   help="print (and with --readme write) the table of --out; run nothing")
     p.add_argument("--clean", action="store_true",
                    help="delete each size's outputs once measured (6M windows: ~35 GB)")
     args = p.parse_args(argv)
+    if args.table_only:
+        text = table(json.loads(Path(args.out).read_text()))
+        print(text)
+        if args.readme:
+            write_readme(text)
+        return
     sizes = sorted(args.windows or [500_000])
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -231,7 +240,8 @@ def main(argv=None) -> None:
                     shutil.rmtree(d)
         write_json(args.out, results)
         print(table(results))
-    print(table(results))
+    if args.readme:
+        write_readme(table(results))
 
 
 def text_stages(prepared: Path, out: Path, limit: int, encode: int, work: Path) -> dict:
@@ -296,30 +306,60 @@ def targets(results: dict) -> dict:
 
 
 def table(results: dict) -> str:
+    """Stages down, sizes across; then the targets with their measured values."""
     gib = 1 << 30
+    rows = list(results["sizes"].values())
 
     def mem(stage):
-        return f"{stage['rss_anon'] / gib:.2f} / {stage['rss'] / gib:.2f}"
-    lines = ["| windows | recordings | prepare s | prepare peak RssAnon / RSS (GiB) | "
-             "teacher windows/s | MiniLM texts/s | train samples/s (in memory) | "
-             "train peak RssAnon / RSS (GiB) | evaluate windows/s | evaluate peak RssAnon "
-             "/ RSS (GiB) | disk (GiB) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for row in results["sizes"].values():
-        n = sum(row["windows"].values())
-        pr, tr, ev = row["prepare"], row["train"], row["evaluate"]
-        mem_train = row.get("train_in_memory", {}).get("samples_per_s")
-        lines.append(
-            f"| {n:,} | {row['recordings']} | {pr['seconds']:.0f} | {mem(pr)} | "
-            f"{row['text']['windows'] / row['text']['seconds']:.0f} | "
-            f"{row['features']['texts'] / row['features']['seconds']:.1f} | "
-            f"{tr.get('samples_per_s') or 0:.0f}"
-            + (f" ({mem_train:.0f})" if mem_train else "") + f" | {mem(tr)} | "
-            f"{ev['windows_per_s']:.0f} | {mem(ev)} | {row['disk_bytes'] / gib:.1f} |")
+        return f"{stage['rss_anon'] / gib:.2f} / {stage['rss'] / gib:.2f} GiB"
+
+    def cell(row, stage, fn):
+        return fn(row[stage]) if stage in row else "-"
+
+    lines = ["| stage | " + " | ".join(f"{sum(r['windows'].values()):,} windows "
+                                         f"({r['recordings']} recordings)" for r in rows)
+             + " |", "|---" * (len(rows) + 1) + "|"]
+    spec = [
+        ("prepare: wall, peak RssAnon / RSS", "prepare",
+         lambda st: f"{st['seconds']:.0f} s, {mem(st)}"),
+        ("store on disk (windows + ArrayRecord)", None,
+         lambda r: f"{r['disk_bytes'] / gib:.1f} GiB"),
+        (f"teacher, {results.get('text_windows_per_split')} windows per split "
+         "(wall incl. start-up)", "text",
+         lambda st: f"{st['windows'] / st['seconds']:.0f} windows/s, {mem(st)}"),
+        (f"MiniLM, {results.get('encode_windows_per_split')} windows per split "
+         "(wall incl. model load)", "features",
+         lambda st: f"{st['texts'] / st['seconds']:.1f} texts/s, {mem(st)}"),
+        (f"train {results['train_steps']} steps, memory-mapped", "train",
+         lambda st: f"{st.get('samples_per_s') or 0:.0f} samples/s, {mem(st)}"),
+        (f"train {results['train_steps']} steps, in memory", "train_in_memory",
+         lambda st: f"{st.get('samples_per_s') or 0:.0f} samples/s, {mem(st)}"),
+        ("loader alone: mapped 0 / 8 threads (in memory)", "loader",
+         lambda st: " / ".join(f"{st[k]['windows_per_s']:,.0f}" for k in
+                               ("mapped_0_threads", "mapped_8_threads") if k in st)
+         + (f" ({st['in_memory']['windows_per_s']:,.0f})" if "in_memory" in st else "")
+         + " windows/s"),
+        ("evaluate the test split, streamed", "evaluate",
+         lambda st: f"{st['windows_per_s']:.0f} windows/s, {mem(st)}"),
+    ]
+    for name, stage, fn in spec:
+        cells = [fn(r) if stage is None else cell(r, stage, fn) for r in rows]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "| target (issue 15) | measured | |", "|---|---|---|"]
     for name, t in (results.get("targets") or {}).items():
-        lines.append(f"\n{name}: {t['value']} (target {t['target']}): "
-                     f"{'met' if t['met'] else 'NOT met'}")
+        lines.append(f"| {name} {t['target']} | {t['value']} | "
+                     f"{'met' if t['met'] else 'not met'} |")
     return "\n".join(lines)
+
+
+def write_readme(text: str, readme: Path = ROOT / "README.md") -> None:
+    """The table between README's scale markers."""
+    start, end = "<!-- scale:start -->", "<!-- scale:end -->"
+    doc = readme.read_text()
+    if start not in doc or end not in doc:
+        raise SystemExit(f"{readme}: no {start} ... {end} markers")
+    head, rest = doc.split(start, 1)
+    readme.write_text(head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
 
 
 if __name__ == "__main__":
