@@ -146,6 +146,10 @@ def _make_handler(server: ChatServer) -> type[BaseHTTPRequestHandler]:
         def _send(self, status: int, payload: Any, *, headers: dict[str, str] | None = None,
                   body: bytes | None = None, cut: bool = False) -> None:
             data = body if body is not None else json.dumps(payload).encode("utf-8")
+            # No longer in flight once the answer starts to go out: the client can only
+            # start its next request after reading it, so counting it until the handler
+            # returns would see one more in flight than the client ever has.
+            self._leave()
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
             self.send_header("Content-Length", str(len(data)))
@@ -160,18 +164,24 @@ def _make_handler(server: ChatServer) -> type[BaseHTTPRequestHandler]:
             self._send(status, {"error": {"message": message, "type": kind, "code": None}},
                        headers=headers)
 
+        def _leave(self) -> None:
+            if getattr(self, "_counted", False):
+                with server._lock:
+                    server.in_flight -= 1
+                self._counted = False
+
         def do_POST(self) -> None:  # noqa: N802 (the name http.server dispatches on)
             with server._lock:
                 server.requests += 1
                 server.in_flight += 1
                 server.max_in_flight = max(server.max_in_flight, server.in_flight)
+            self._counted = True
             try:
                 self._handle()
             except (BrokenPipeError, ConnectionResetError):
                 pass  # the client gave up (its timeout): nothing left to tell it
             finally:
-                with server._lock:
-                    server.in_flight -= 1
+                self._leave()
 
         def _handle(self) -> None:
             length = int(self.headers.get("Content-Length") or 0)
