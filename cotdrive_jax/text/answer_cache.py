@@ -52,10 +52,15 @@ def messages_hash(messages: Sequence[Mapping[str, Any]]) -> str:
 
 
 def answer_key(*, model: str, temperature: float, max_tokens: int,
-               messages: Sequence[Mapping[str, Any]]) -> str:
-    """The cache key: everything the endpoint's answer depends on, hashed."""
+               messages: Sequence[Mapping[str, Any]],
+               extra: Mapping[str, Any] | None = None) -> str:
+    """The cache key: everything the endpoint's answer depends on, hashed. `extra`: other
+    request fields (e.g. a grammar); left out of the key when empty, so keys made before
+    it existed still match."""
     payload = {"model": model, "temperature": float(temperature),
                "max_tokens": int(max_tokens), "messages": [dict(m) for m in messages]}
+    if extra:
+        payload["extra"] = dict(extra)
     return sha256_hex(canonical_json(payload))
 
 

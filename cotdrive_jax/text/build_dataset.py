@@ -27,6 +27,9 @@ restart keeps the content-keyed feature cache.
 A scene whose answers the section parser keeps rejecting (after the backend's re-asks) is
 listed in OUT/{split}.failed.jsonl with its window id and the error, and the build goes
 on; bad windows and an endpoint that stays down stop it instead, losing nothing written.
+An endpoint that cannot be reached or refuses (connection refused, bad key, unknown model,
+no answer within timeout_s) ends the run with one line, `error: POST <url> ...; check
+...` naming the URL and what to check, and exit status 3 (2: bad arguments or input).
 The openai teacher's answer cache defaults to OUT.answers.jsonl beside OUT, so paid
 answers survive --force and a killed run asks nothing twice.
 
@@ -83,6 +86,7 @@ from cotdrive_jax.text.jsonl import count_lines, iter_jsonl
 from cotdrive_jax.text.split_writer import FEATURES_DIR, SplitWriter, prepare_out
 from cotdrive_jax.text.teachers import get_teacher, parse_options
 from cotdrive_jax.text.teachers.analytic import with_default_map
+from cotdrive_jax.text.teachers.openai_chat import OpenAIRequestError
 
 log = logging.getLogger(__name__)
 
@@ -275,9 +279,20 @@ RECORD_FIELDS = ("id", "index", "split", "recording", "agent_id", "frame", "t0",
                  "prompt", "steps", "annotation", "teacher", "teacher_version", "cot")
 
 
+EXIT_ENDPOINT = 3  # the teacher's endpoint is unreachable or refuses (2: bad arguments)
+
+
+class WorkersFailed(RuntimeError):
+    """A worker process exited non-zero (its own error went to stderr first)."""
+
+
 def _worker(kwargs: dict) -> None:
     cli_logging.setup()
-    build_text_dataset(**kwargs)
+    try:
+        build_text_dataset(**kwargs)
+    except OpenAIRequestError as e:  # one line per worker, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(EXIT_ENDPOINT) from None
 
 
 def run_workers(target, jobs: Sequence[dict]) -> None:
@@ -297,7 +312,7 @@ def run_workers(target, jobs: Sequence[dict]) -> None:
                 p.join()
     bad = [f"{p.name} (exit {p.exitcode})" for p in procs if p.exitcode != 0]
     if bad:
-        raise RuntimeError(f"worker processes failed: {', '.join(bad)}; rerun to resume "
+        raise WorkersFailed(f"worker processes failed: {', '.join(bad)}; rerun to resume "
                            f"(finished work is kept)")
 
 
@@ -613,6 +628,9 @@ def main(argv=None) -> None:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e
+    except (OpenAIRequestError, WorkersFailed) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(EXIT_ENDPOINT if isinstance(e, OpenAIRequestError) else 1) from None
     if "pending" in meta:
         print(f"{args.out}: shard {args.shard} done; {', '.join(meta['pending'])} wait for "
               f"other shards (the last to finish merges)")

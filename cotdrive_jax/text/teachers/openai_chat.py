@@ -9,6 +9,14 @@ What it guarantees, because a teacher run is long, paid for, and gets interrupte
   and truncated or unparsable response bodies. Other 4xx (401 bad key, 400 bad request)
   fail at once with the server's own message. After `max_retries` retries the error
   names the URL and the last status.
+- An endpoint that has never answered is not waited for: until the first HTTP response
+  (of any status), a refused connection or an unresolvable host is retried only
+  `connect_retries` times (default 2, a few seconds), so a wrong URL or a server that
+  is not running fails in seconds, not after the full backoff. Once it has answered, a
+  refused connection is a restart and gets the full `max_retries`.
+- Every give-up is an OpenAIRequestError whose message is one line: the URL, what
+  happened, and what to check (`check`: the server, the key, the model name, the
+  timeout); build_dataset prints it as `error: ...` and exits 3, without a traceback.
 - An answer that the caller's `validate` rejects (e.g. the dialogue's section parser
   raising SectionError, a ValueError) is appended to the conversation with the
   dialogue's correction message (which names what was wrong) and asked again, up to
@@ -18,6 +26,10 @@ What it guarantees, because a teacher run is long, paid for, and gets interrupte
   conversation. A cached answer is served without network, and goes through `validate`
   exactly like a fresh one: a rejected answer is recorded too, so a rerun replays the
   same re-asks from the cache instead of paying for them again.
+
+`extra_body` (a dict, JSON text, or "@file.json"): more fields for every request body,
+e.g. a local server's output constraint (llama.cpp: {"grammar": GBNF text}, see
+text/grammar.py; vLLM: {"guided_regex": ...}). Part of the cache key and of `version`.
 
 Configuration: arguments, else the environment: OPENAI_BASE_URL (default
 https://api.openai.com/v1), OPENAI_MODEL (default gpt-4-turbo), OPENAI_API_KEY. A key is
@@ -38,10 +50,18 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from cotdrive_jax.text import dialogue
-from cotdrive_jax.text.answer_cache import AnswerCache, answer_key, messages_hash, open_cache
+from cotdrive_jax.text.answer_cache import (
+    AnswerCache,
+    answer_key,
+    canonical_json,
+    messages_hash,
+    open_cache,
+    sha256_hex,
+)
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 DEFAULT_MODEL = "gpt-4-turbo"
@@ -55,22 +75,55 @@ class OpenAIConfigError(ValueError):
 
 
 class OpenAIRequestError(RuntimeError):
-    """The endpoint refused the request, or kept failing until retries ran out."""
+    """The endpoint refused the request, or kept failing until retries ran out.
 
-    def __init__(self, message: str, *, url: str, status: int | None) -> None:
-        super().__init__(message)
+    str() is one line: the URL, what happened and, after "; check ", what to check.
+    """
+
+    def __init__(self, message: str, *, url: str, status: int | None,
+                 check: str = "") -> None:
+        message = " ".join(message.split())  # one line, whatever the server sent
+        super().__init__(f"{message}; check {check}" if check else message)
         self.url = url
         self.status = status
+        self.check = check
+
+
+def what_to_check(status: int | None, kind: str = "") -> str:
+    """What a user should look at after a failure with this HTTP status (None: no HTTP
+    response; `kind` "connect", "timeout" or "protocol" says what went wrong instead)."""
+    if status in (401, 403):
+        return ("the API key (OPENAI_API_KEY or --option api_key=...) and that it may use "
+                "this model")
+    if status == 404:
+        return ("the model name (--option model=... or OPENAI_MODEL; GET <base_url>/models "
+                "lists the served ones) and that base_url ends in /v1")
+    if status == 429:
+        return "the account's rate limit and quota, or lower --option max_concurrency"
+    if status is not None and status >= 500:
+        return "the server's log (it failed on its side), then rerun to resume"
+    if status is not None:
+        return "the request options (model, max_tokens, temperature) against the server"
+    if kind == "timeout":
+        return ("that the server is answering (its log, its load), or raise "
+                "--option timeout_s=...")
+    if kind == "protocol":
+        return ("that base_url (--option base_url=... or OPENAI_BASE_URL) is an "
+                "OpenAI-compatible endpoint ending in /v1")
+    return ("that the server is running and reachable there, and base_url "
+            "(--option base_url=... or OPENAI_BASE_URL)")
 
 
 class _Transient(Exception):
-    """One failed attempt worth retrying; `wait_s` is the server's Retry-After, if any."""
+    """One failed attempt worth retrying; `wait_s` is the server's Retry-After, if any;
+    `kind`: "http", "connect" (no connection), "timeout" or "protocol" (a broken body)."""
 
     def __init__(self, what: str, *, status: int | None = None,
-                 wait_s: float | None = None) -> None:
+                 wait_s: float | None = None, kind: str = "http") -> None:
         super().__init__(what)
         self.status = status
         self.wait_s = wait_s
+        self.kind = kind
 
 
 @dataclass(frozen=True)
@@ -80,6 +133,7 @@ class OpenAIConfig:
     api_key: str = field(repr=False)  # never printed: reprs end up in logs
     timeout_s: float = 60.0
     max_retries: int = 6
+    connect_retries: int = 2
     backoff_s: float = 1.0
     max_backoff_s: float = 30.0
     temperature: float = 0.0
@@ -87,6 +141,7 @@ class OpenAIConfig:
     max_reasks: int = 2
     max_in_flight: int | None = None
     seed: int | None = None
+    extra_body: Mapping[str, Any] | None = None
 
     @property
     def url(self) -> str:
@@ -109,11 +164,12 @@ def resolve_config(*, base_url: str | None = None, model: str | None = None,
     if not base_url.startswith(("http://", "https://")):
         raise OpenAIConfigError(f"base_url / OPENAI_BASE_URL must start with http:// or "
                                 f"https://, got {base_url!r}")
+    numbers["extra_body"] = _extra_body(numbers.get("extra_body"))
     config = OpenAIConfig(base_url=base_url, model=model, api_key=api_key.strip(), **numbers)
     for name in ("timeout_s", "backoff_s", "max_backoff_s"):
         if not getattr(config, name) > 0:
             raise OpenAIConfigError(f"{name} must be > 0, got {getattr(config, name)!r}")
-    for name in ("max_retries", "max_reasks"):
+    for name in ("max_retries", "connect_retries", "max_reasks"):
         if int(getattr(config, name)) < 0:
             raise OpenAIConfigError(f"{name} must be >= 0, got {getattr(config, name)!r}")
     if int(config.max_tokens) < 1:
@@ -121,6 +177,31 @@ def resolve_config(*, base_url: str | None = None, model: str | None = None,
     if config.max_in_flight is not None and int(config.max_in_flight) < 1:
         raise OpenAIConfigError(f"max_in_flight must be >= 1, got {config.max_in_flight!r}")
     return config
+
+
+_OWN_FIELDS = ("model", "messages", "temperature", "max_tokens")
+
+
+def _extra_body(value: Any) -> dict[str, Any] | None:
+    """extra_body as a dict: given as one, as JSON text, or as "@path" to a JSON file."""
+    if value is None or value == "" or value == {}:
+        return None
+    if isinstance(value, str):
+        source = value
+        try:
+            text = Path(value[1:]).read_text() if value.startswith("@") else value
+            value = json.loads(text)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise OpenAIConfigError(f"extra_body {source[:80]!r}: not a JSON object or "
+                                    f"@file of one ({exc})") from exc
+    if not isinstance(value, Mapping):
+        raise OpenAIConfigError(f"extra_body must be a JSON object, got "
+                                f"{type(value).__name__}")
+    clash = sorted(set(value) & set(_OWN_FIELDS))
+    if clash:
+        raise OpenAIConfigError(f"extra_body may not set {', '.join(clash)}: use the "
+                                f"option of that name")
+    return dict(value)
 
 
 RETRY_AFTER_CAP = 4.0  # a server's Retry-After is obeyed up to this many max_backoff_s,
@@ -159,10 +240,10 @@ def _server_message(body: bytes) -> str:
         error = json.loads(text).get("error")
         message = error.get("message") if isinstance(error, dict) else error
         if message:
-            return str(message)
+            return " ".join(str(message).split())
     except (json.JSONDecodeError, AttributeError):
         pass
-    return text.strip()[:500] or "(empty body)"
+    return " ".join(text.split())[:500] or "(empty body)"
 
 
 def _answer_text(body: bytes) -> str:
@@ -172,10 +253,11 @@ def _answer_text(body: bytes) -> str:
         payload = json.loads(body)
         message = payload["choices"][0]["message"]
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _Transient(f"unparsable response body ({exc}; {len(body)} bytes)") from exc
+        raise _Transient(f"unparsable response body ({exc}; {len(body)} bytes)",
+                         kind="protocol") from exc
     except (KeyError, IndexError, TypeError) as exc:
         raise _Transient(f"response is not a chat completion (no choices[0].message): "
-                         f"{body[:200]!r}") from exc
+                         f"{body[:200]!r}", kind="protocol") from exc
     content = message.get("content") if isinstance(message, dict) else None
     # None: the model produced no text (e.g. it tried a tool call). Passed on as "" so
     # `validate` rejects it and the model is asked again, like any malformed answer.
@@ -197,11 +279,14 @@ class OpenAIChatBackend:
         self.name = f"openai:{config.model}"
         self.version = (f"openai:{config.model};temperature={config.temperature:g};"
                         f"max_tokens={config.max_tokens};prompts={prompt_version or 'none'}")
+        if config.extra_body:
+            self.version += f";extra={sha256_hex(canonical_json(config.extra_body))[:12]}"
         self._rng = random.Random(config.seed)
         self._rng_lock = threading.Lock()
         self._slots = (threading.BoundedSemaphore(config.max_in_flight)
                        if config.max_in_flight else None)
         self._stats_lock = threading.Lock()
+        self._reached = False  # set by the first HTTP response, of any status
         self.stats = {"requests": 0, "retries": 0, "reasks": 0, "cache_hits": 0,
                       "answers": 0}
 
@@ -240,7 +325,8 @@ class OpenAIChatBackend:
         retries), appended to the cache before it is returned."""
         config = self.config
         key = answer_key(model=config.model, temperature=config.temperature,
-                         max_tokens=config.max_tokens, messages=messages)
+                         max_tokens=config.max_tokens, messages=messages,
+                         extra=config.extra_body)
         if self.cache is not None:
             cached = self.cache.get(key)
             if cached is not None:
@@ -256,22 +342,32 @@ class OpenAIChatBackend:
     # -- HTTP ------------------------------------------------------------------------------
     def _post_with_retries(self, messages: Sequence[Mapping[str, str]]) -> str:
         config = self.config
-        body = json.dumps({"model": config.model, "messages": list(messages),
+        body = json.dumps({**(config.extra_body or {}),
+                           "model": config.model, "messages": list(messages),
                            "temperature": config.temperature,
                            "max_tokens": int(config.max_tokens)}).encode("utf-8")
         last: _Transient | None = None
-        for attempt in range(config.max_retries + 1):
-            if attempt:
+        attempts = 0
+        while True:
+            if attempts:
                 self._count("retries")
-                time.sleep(self._delay_s(attempt - 1, last))
+                time.sleep(self._delay_s(attempts - 1, last))
+            attempts += 1
             try:
                 return self._post_once(body)
             except _Transient as exc:
                 last = exc
-        status = f"HTTP {last.status}" if last and last.status else "no HTTP status"
+            # Never reached (a wrong URL, a server not started): give up soon.
+            limit = (min(config.max_retries, config.connect_retries)
+                     if last.kind == "connect" and not self._reached else config.max_retries)
+            if attempts > limit:
+                break
+        status = f"HTTP {last.status}" if last.status else "no HTTP status"
+        never = " (it never answered)" if not self._reached else ""
         raise OpenAIRequestError(
-            f"POST {config.url} failed after {config.max_retries + 1} attempt(s); last: "
-            f"{status}: {last}", url=config.url, status=last.status if last else None)
+            f"POST {config.url} failed after {attempts} attempt(s){never}; last: "
+            f"{status}: {last}", url=config.url, status=last.status,
+            check=what_to_check(last.status, last.kind))
 
     def _delay_s(self, retry: int, last: _Transient | None) -> float:
         """Exponential backoff with 'equal jitter' (half fixed, half random: spreads the
@@ -297,25 +393,30 @@ class OpenAIChatBackend:
             with urllib.request.urlopen(request, timeout=config.timeout_s) as response:
                 raw = response.read()
         except urllib.error.HTTPError as exc:
+            self._reached = True
             status, message = exc.code, _server_message(_read_quietly(exc))
             if status >= 500 or status in _RETRY_4XX:
                 raise _Transient(message, status=status,
                                  wait_s=_retry_after_s(exc.headers)) from exc
             raise OpenAIRequestError(
                 f"POST {config.url} refused with HTTP {status}: {message}",
-                url=config.url, status=status) from exc
+                url=config.url, status=status, check=what_to_check(status)) from exc
         except TimeoutError as exc:
-            raise _Transient(f"no answer within timeout_s={config.timeout_s:g}") from exc
+            raise _Transient(f"no answer within timeout_s={config.timeout_s:g}",
+                             kind="timeout") from exc
         except urllib.error.URLError as exc:  # refused, reset, DNS: reason says which
             if isinstance(exc.reason, TimeoutError):
-                raise _Transient(f"no answer within timeout_s={config.timeout_s:g}") from exc
-            raise _Transient(f"connection failed: {exc.reason}") from exc
+                raise _Transient(f"no answer within timeout_s={config.timeout_s:g}",
+                                 kind="timeout") from exc
+            raise _Transient(f"connection failed: {exc.reason}", kind="connect") from exc
         except (http.client.HTTPException, ConnectionError, OSError) as exc:
             # IncompleteRead (body cut short), RemoteDisconnected, reset mid-body.
-            raise _Transient(f"connection broke: {type(exc).__name__}: {exc}") from exc
+            raise _Transient(f"connection broke: {type(exc).__name__}: {exc}",
+                             kind="protocol") from exc
         finally:
             if self._slots:
                 self._slots.release()
+        self._reached = True
         return _answer_text(raw)
 
 
@@ -348,11 +449,13 @@ def _prompt_version() -> str:
 
 def make_openai_backend(*, base_url: str | None = None, model: str | None = None,
                         api_key: str | None = None, timeout_s: float = 60,
-                        max_retries: int = 6, backoff_s: float = 1.0,
+                        max_retries: int = 6, connect_retries: int = 2, backoff_s: float = 1.0,
                         max_backoff_s: float = 30, temperature: float = 0.0,
                         max_tokens: int = 1024, cache_path: str | os.PathLike | None = None,
                         max_reasks: int = 2, max_in_flight: int | None = None,
-                        seed: int | None = None) -> OpenAIChatBackend:
+                        seed: int | None = None,
+                        extra_body: Mapping[str, Any] | str | None = None
+                        ) -> OpenAIChatBackend:
     """An OpenAIChatBackend from arguments and the environment (see the module doc).
 
     `cache_path`: JSONL answer cache (created if absent; reloaded, and a torn last line
@@ -361,11 +464,12 @@ def make_openai_backend(*, base_url: str | None = None, model: str | None = None
     """
     config = resolve_config(base_url=base_url, model=model, api_key=api_key,
                             timeout_s=float(timeout_s), max_retries=int(max_retries),
+                            connect_retries=int(connect_retries),
                             backoff_s=float(backoff_s), max_backoff_s=float(max_backoff_s),
                             temperature=float(temperature), max_tokens=int(max_tokens),
                             max_reasks=int(max_reasks),
                             max_in_flight=None if max_in_flight is None else int(max_in_flight),
-                            seed=seed)
+                            seed=seed, extra_body=extra_body)
     cache = open_cache(cache_path) if cache_path is not None else None
     return OpenAIChatBackend(config, cache=cache, prompt_version=_prompt_version())
 
