@@ -332,13 +332,15 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     lead = sharding_lib.is_lead()
     folders = data_folders(config)
     task = forecast_inputs.task_of(folders["windows"])
-    train_arrays = forecast_inputs.forecast_arrays(
+    # Memory-mapped, pickled as its paths (a grain worker reopens the files); or, with
+    # data.in_memory, the window fields copied into memory (pickled as arrays).
+    source = forecast_inputs.forecast_source(
         folders["windows"], folders["text"], "train", slug=folders["slug"],
         text_dim=config.model.get("text_dim", 384))
     if config.data.get("in_memory", False):
-        train_arrays = {k: np.array(v) if isinstance(v, np.memmap) else v
-                        for k, v in train_arrays.items()}
-    config = resolve_config(config, task, train_arrays["text_feat"].shape[1])
+        source = pipeline.ArraySource({k: np.array(v) if isinstance(v, np.memmap) else v
+                                       for k, v in source.arrays.items()})
+    config = resolve_config(config, task, source.arrays["text_feat"].shape[1])
     if lead:
         save_config(config, workdir)
     tc = config.train
@@ -352,7 +354,6 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     sharding_lib.check_batch_size(tc.batch_size, mesh, "train.batch_size")
     local_bs = sharding_lib.local_batch_size(tc.batch_size)
     pcount, pindex = jax.process_count(), jax.process_index()
-    source = pipeline.ArraySource(train_arrays)
     full_epoch = pipeline.batches_per_epoch(len(source), local_bs, shard_count=pcount)
     if full_epoch == 0:
         raise ValueError(f"{len(source)} training windows are fewer than one batch of "
