@@ -70,7 +70,10 @@ def test_empty_road_is_low_risk_and_says_so(teacher):
 
 @pytest.mark.parametrize("scene,side", [(ts.lane_change_left, "left"),
                                         (ts.lane_change_right, "right")])
-def test_clear_lane_change_history_predicts_that_side(teacher, scene, side):
+def test_clear_lane_change_history_predicts_that_side(scene, side):
+    # The scenes drift at 0.5 m/s; the fitted default lane_cue_mps (0.8, NGSIM noise)
+    # takes that as a lane change only with a MOBIL incentive, so the cue is set below it.
+    teacher = get_teacher("analytic", lane_cue_mps=0.4)
     result = _annotate(teacher, scene(HIGHWAY))
     assert dialogue.annotation_maneuver(result.annotation)[0] == side
     x_end = dialogue.annotation_future(result.annotation)[-1][1]

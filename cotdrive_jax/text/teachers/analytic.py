@@ -59,27 +59,30 @@ from cotdrive_jax.text.map_facts import (
     windows_have_map,
 )
 
-VERSION = "5"  # bump when the reasoning or its wording changes (part of teacher.version)
+VERSION = "6"  # bump when the reasoning or its wording changes (part of teacher.version)
 URGENCY_HIGH, URGENCY_MEDIUM = 0.85, 0.5  # combined urgency that alone makes risk high/medium
 MAX_LISTED = 6  # agents named in an answer's lists (most urgent first); the rest counted
 
 
 @dataclasses.dataclass(frozen=True)
 class AnalyticParams:
-    mobil: dm.MobilParams = dm.MobilParams()
-    gaps: dm.GapParams = dm.GapParams()
-    desired_frac: float = 0.05  # desired speed: current speed x (1 + this) ...
-    desired_accel_s: float = 3.0  # ... + this many seconds of an observed acceleration
-    min_headway_s: float = 0.6  # a driver's revealed headway is not taken below this
-    accel_tau_s: float = 8.0  # observed acceleration hands over to IDM's within this
-    lane_cue_mps: float = 0.2  # lateral speed that counts as a lane change under way
-    weak_cue_mps: float = 0.05  # a slower drift counts only if MOBIL finds it plausible
-    weak_cue_incentive_mps2: float = -1.0
-    mobil_predict_mps2: float = 2.5  # MOBIL incentive that predicts a change with no cue
+    # Defaults since VERSION 6: fitted on US-101 (NGSIM, CommonRoad) train windows with
+    # SUMO highway's lateral kappa as a constraint (text/calibrate.py, its START holds the
+    # SUMO-tuned values they replace; docs/teacher_calibration.md).
+    mobil: dm.MobilParams = dm.MobilParams(politeness=0.6)
+    gaps: dm.GapParams = dm.GapParams(lag_s=1.0)
+    desired_frac: float = 0.0  # desired speed: current speed x (1 + this) ...
+    desired_accel_s: float = 0.0  # ... + this many seconds of an observed acceleration
+    min_headway_s: float = 0.3  # a driver's revealed headway is not taken below this
+    accel_tau_s: float = 1.0  # observed acceleration hands over to IDM's within this
+    lane_cue_mps: float = 0.8  # lateral speed that counts as a lane change under way
+    weak_cue_mps: float = 0.3  # a slower drift counts only if MOBIL finds it plausible
+    weak_cue_incentive_mps2: float = 1.0
+    mobil_predict_mps2: float = 4.0  # MOBIL incentive that predicts a change with no cue
     require_lane_evidence: bool = True  # MOBIL only toward a lane seen in use
     lane_change_s: float = 4.0  # duration of a lane change (SUMO's default too)
     lane_change_delay_s: float = 0.5  # a predicted (not yet started) change begins after
-    drift_tau_s: float = 1.0  # a small lateral drift fades within this when keeping lane
+    drift_tau_s: float = 0.25  # a small lateral drift fades within this when keeping lane
     turn_tau_s: float = 8.0  # an observed yaw rate decays within this
     turn_rise_gain: float = 1.0  # seconds a rising yaw rate keeps rising at its recent rate
     turn_total_deg: float = 90.0  # a junction turn, in all
@@ -89,14 +92,14 @@ class AnalyticParams:
     seen_change_max_s: float = math.inf  # a change seen longer ago than this predicts keep
     pred_decel_ratio: float = 0.8  # predicted speed ratio below this: decelerate ...
     pred_accel_ratio: float = 1.25  # ... above this: accelerate (the labels use 0.8/1.25)
-    idm_accel_scale: float = 1.0  # x each type's IDM maximum acceleration
-    idm_decel_scale: float = 1.0  # x each type's IDM comfortable deceleration
+    idm_accel_scale: float = 0.25  # x each type's IDM maximum acceleration
+    idm_decel_scale: float = 1.5  # x each type's IDM comfortable deceleration
     idm_headway_scale: float = 1.0  # x each type's IDM desired time headway
     future_cv: bool = False  # Future: constant velocity (baselines.constant_velocity) ...
     cv_correction: float = 1.0  # ... plus this x IDM's deviation from constant speed
     # With map facts (option map=DIR; text/map_facts.py):
-    map_lane_limits: bool = True  # no drift / MOBIL change toward a side the map has no lane
-    merge_cue_mps: float = 0.1  # on a ramp, an auxiliary or an ending lane: a drift toward
+    map_lane_limits: bool = False  # no drift / MOBIL change toward a side the map has no lane
+    merge_cue_mps: float = 0.3  # on a ramp, an auxiliary or an ending lane: a drift toward
     #                             the through lanes this fast is a lane change under way
 
 
