@@ -226,4 +226,21 @@ def test_annotation_grammar_names_every_field_level_and_horizon():
 
 def test_annotation_grammar_is_accepted_by_llama_cpp():
     llama_cpp = pytest.importorskip("llama_cpp", reason="llama-cpp-python not installed")
-    llama_cpp.LlamaGrammar.from_string(annotation_gbnf((1, 2, 3, 4, 5)), verbose=False)
+    from cotdrive_jax.lm.gguf import shipped_smollm2_gguf
+
+    try:
+        gguf = shipped_smollm2_gguf()
+    except FileNotFoundError as e:
+        pytest.skip(str(e))
+    llm = llama_cpp.Llama(model_path=str(gguf), vocab_only=True, verbose=False)
+    vocab = llama_cpp.llama_model_get_vocab(llm._model.model)
+
+    def parses(grammar: str) -> bool:  # llama.cpp's own GBNF parser: NULL on an error
+        sampler = llama_cpp.llama_sampler_init_grammar(vocab, grammar.encode(), b"root")
+        if sampler:
+            llama_cpp.llama_sampler_free(sampler)
+        return bool(sampler)
+
+    assert not parses('root ::= "a" ((')  # the check can fail
+    for horizons in [(1,), (1, 2, 3, 4, 5), (2, 4, 6, 8)]:
+        assert parses(annotation_gbnf(horizons)), horizons

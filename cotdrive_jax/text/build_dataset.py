@@ -2,7 +2,7 @@
 
     python -m cotdrive_jax.text.build_dataset --windows DIR --teacher analytic --out DIR \
         [--no-cot] [--limit N] [--option KEY=VALUE ...] [--features] [--encoder FOLDER] \
-        [--shard K/N | --workers W]
+        [--shard K/N | --workers W] [--batch B]
     python -m cotdrive_jax.text.build_dataset --windows NGSIM_DIR --windows HIGHD_DIR \
         --text-sample paper --out SAMPLE_DIR          # the student's fine-tuning sample
 
@@ -578,6 +578,10 @@ def main(argv=None) -> None:
                    help="only these splits (repeatable; default all)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="teacher option, e.g. model=gpt-4-turbo max_concurrency=8")
+    p.add_argument("--batch", type=int, default=256,
+                   help="windows per durable write (one fsync each; default 256): a kill "
+                        "loses at most one batch in progress, its answers kept by the "
+                        "openai teacher's answer cache")
     p.add_argument("--shard", default="0/1", metavar="K/N",
                    help="annotate windows K::N of each split into OUT/shards/ (resumable); "
                         "the last shard to finish merges OUT/{split}.jsonl (default 0/1)")
@@ -604,6 +608,8 @@ def main(argv=None) -> None:
         shard = parse_shard(args.shard)
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: must be >= 1")
+        if args.batch < 1:
+            raise ValueError(f"--batch {args.batch}: must be >= 1")
         if args.text_sample is not None:
             if args.features or shard != (0, 1) or args.workers > 1 or args.limit:
                 raise ValueError("--text-sample builds the student's sample on its own: "
@@ -624,7 +630,8 @@ def main(argv=None) -> None:
             windows=args.windows[0], out=args.out, teacher_name=args.teacher,
             teacher_options=parse_options(args.option), cot=not args.no_cot,
             limit=args.limit, splits=tuple(args.split or SPLITS), force=args.force,
-            progress=not args.no_progress, shard=shard, workers=args.workers)
+            progress=not args.no_progress, shard=shard, workers=args.workers,
+            batch=args.batch)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e
