@@ -193,6 +193,19 @@ def test_cli_unreachable_endpoint_is_one_line_exit_3_no_traceback(windows, tmp_p
     assert seconds < 60, seconds  # not the full backoff (7 attempts, ~1 min)
 
 
+def test_cli_workers_each_say_it_in_one_line(windows, tmp_path):
+    url = f"http://127.0.0.1:{free_port()}/v1"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "cotdrive_jax.text.build_dataset",
+                           *build_args(windows, tmp_path / "text", url), "--workers", "2"],
+                          capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert sum(e.startswith(f"error: POST {url}/chat/completions") for e in errors) >= 1
+    assert errors[-1].startswith("error: worker processes failed: ") and "(exit 3)" in \
+        errors[-1], proc.stderr
+
+
 @pytest.mark.parametrize("status,check", [(401, "the API key"), (404, "the model name")])
 def test_cli_refusing_endpoint_exits_3(windows, tmp_path, capsys, status, check):
     with Canned(status, "refused here") as server:
