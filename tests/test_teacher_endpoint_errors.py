@@ -245,7 +245,7 @@ def test_annotation_grammar_is_accepted_by_llama_cpp():
         gguf = shipped_smollm2_gguf()
     except FileNotFoundError as e:
         pytest.skip(str(e))
-    llm = llama_cpp.Llama(model_path=str(gguf), vocab_only=True, verbose=False)
+    llm = llama_cpp.Llama(model_path=str(gguf), vocab_only=True)  # verbose: no /dev/null leak
     vocab = llama_cpp.llama_model_get_vocab(llm._model.model)
 
     def parses(grammar: str) -> bool:  # llama.cpp's own GBNF parser: NULL on an error
