@@ -4,11 +4,11 @@
                                 [--batches 300] [--batch-size 64]
 
 The same source and loader as `cotdrive_jax.train` (the train split's model fields,
-memory-mapped unless --in-memory; no language input; a global shuffle, so batches are
-random windows of the whole split), timed over --batches batches after 5 warm-up
-batches. Prints one JSON line: windows/s the loader sustains. Training is bound by the
-loader only where this is below the train step's own samples/s; bench/scale.py runs it
-beside each training stage.
+memory-mapped without readahead unless --in-memory or --readahead; no language input; a
+global shuffle, so batches are random windows of the whole split), timed over --batches
+batches after 5 warm-up batches. Prints one JSON line: windows/s the loader sustains.
+Training is bound by the loader only where this is below the train step's own samples/s;
+bench/scale.py runs it beside each training stage.
 """
 
 from __future__ import annotations
@@ -31,10 +31,13 @@ def main(argv=None) -> None:
     p.add_argument("--windows", required=True)
     p.add_argument("--in-memory", action="store_true")
     p.add_argument("--read-threads", type=int, default=0)
+    p.add_argument("--readahead", action="store_true",
+                   help="leave the kernel's readahead on (training turns it off)")
     p.add_argument("--batches", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=64)
     args = p.parse_args(argv)
-    arrays = forecast_inputs.forecast_arrays(args.windows, None, "train", text_dim=384)
+    arrays = forecast_inputs.forecast_arrays(args.windows, None, "train", text_dim=384,
+                                             random_access=not args.readahead)
     if args.in_memory:
         arrays = {k: np.array(v) if isinstance(v, np.memmap) else v for k, v in arrays.items()}
     loader = pipeline.make_loader(pipeline.ArraySource(arrays), batch_size=args.batch_size,
@@ -48,7 +51,8 @@ def main(argv=None) -> None:
         next(it)
     seconds = time.perf_counter() - t0
     print(json.dumps({"windows": len(arrays["lat"]), "in_memory": args.in_memory,
-                      "read_threads": args.read_threads, "batches": args.batches,
+                      "read_threads": args.read_threads, "readahead": args.readahead,
+                      "batches": args.batches,
                       "windows_per_s": round(args.batches * args.batch_size / seconds, 1)}))
 
 

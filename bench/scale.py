@@ -25,7 +25,8 @@ Stages per size:
   `--train-steps` steps from the memory-mapped store (and, at the smallest size only,
   `train_in_memory`: the same with `data.in_memory=True`, the in-memory baseline);
 - `loader`: the training loader alone (bench/loader_rate.py), windows/s it delivers
-  memory-mapped with 0 and 8 read threads (and in memory at the smallest size): what
+  memory-mapped as training reads it (readahead off), with the kernel's readahead, with
+  8 read threads (and in memory at the smallest size): what
   the data side can feed, apart from the model's step and the machine's other load;
 - `evaluate`: the test split, streamed batch by batch, model and constant velocity.
 Targets (issue 15): training peak RssAnon < 3 GB at every size and flat between sizes
@@ -266,10 +267,11 @@ def text_stages(prepared: Path, out: Path, limit: int, encode: int, work: Path) 
 
 
 def loader_rates(prepared: Path, work: Path, size: int, in_memory: bool) -> dict:
-    """bench/loader_rate.py: the loader alone, memory-mapped with 0 and 8 read threads
+    """bench/loader_rate.py: the loader alone, memory-mapped as training reads it (no
+    readahead, the prefetch thread), with the kernel's readahead, with 8 read threads
     (and in memory at the smallest size)."""
     out = {}
-    runs = [("mapped_0_threads", ["--read-threads", "0"]),
+    runs = [("mapped", []), ("mapped_readahead", ["--readahead"]),
             ("mapped_8_threads", ["--read-threads", "8"])]
     if in_memory:
         runs.append(("in_memory", ["--in-memory"]))
@@ -334,9 +336,9 @@ def table(results: dict) -> str:
          lambda st: f"{st.get('samples_per_s') or 0:.0f} samples/s, {mem(st)}"),
         (f"train {results['train_steps']} steps, in memory", "train_in_memory",
          lambda st: f"{st.get('samples_per_s') or 0:.0f} samples/s, {mem(st)}"),
-        ("loader alone: mapped 0 / 8 threads (in memory)", "loader",
+        ("loader alone: mapped / with readahead / 8 threads (in memory)", "loader",
          lambda st: " / ".join(f"{st[k]['windows_per_s']:,.0f}" for k in
-                               ("mapped_0_threads", "mapped_8_threads") if k in st)
+                               ("mapped", "mapped_readahead", "mapped_8_threads") if k in st)
          + (f" ({st['in_memory']['windows_per_s']:,.0f})" if "in_memory" in st else "")
          + " windows/s"),
         ("evaluate the test split, streamed", "evaluate",

@@ -109,10 +109,11 @@ def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
     # Read the train split's window fields into memory (only where they fit: ~4 KB a
     # window); False reads them memory-mapped from the store, page by page.
     c.data.in_memory = False
-    # grain read threads gathering batches; -1: 8 from the memory-mapped store (a batch is
-    # ~640 page faults that wait on the disk once the store outgrows the page cache, so
-    # batches are read in parallel: 48 -> 9 ms a batch at 7M windows), 0 in memory.
-    c.data.read_threads = -1
+    # grain read threads gathering batches (0: the prefetch thread gathers them). The
+    # train split's memory maps are read without readahead (store.advise_random), which
+    # makes one thread enough at 7M windows; more help where each read waits long (a
+    # network file system), and cost CPU the train step needs on a small machine.
+    c.data.read_threads = 0
     c.data.prefetch = 2
 
     # Where F_s comes from. "teacher": the teacher's annotations (data.text). Issue 5 adds

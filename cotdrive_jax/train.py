@@ -85,7 +85,6 @@ log = logging.getLogger("cotdrive_jax.train")
 
 CONFIG_JSON = "config.json"
 METRICS_JSONL = "metrics.jsonl"
-MAPPED_READ_THREADS = 8  # grain read threads for a memory-mapped store (data.read_threads=-1)
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -336,7 +335,7 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     # data.in_memory, the window fields copied into memory (pickled as arrays).
     source = forecast_inputs.forecast_source(
         folders["windows"], folders["text"], "train", slug=folders["slug"],
-        text_dim=config.model.get("text_dim", 384))
+        text_dim=config.model.get("text_dim", 384), random_access=True)
     if config.data.get("in_memory", False):
         source = pipeline.ArraySource({k: np.array(v) if isinstance(v, np.memmap) else v
                                        for k, v in source.arrays.items()})
@@ -362,9 +361,7 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     total_steps = int(tc.epochs) * steps_per_epoch
     if tc.get("max_steps", 0):
         total_steps = min(total_steps, int(tc.max_steps))
-    read_threads = int(config.data.get("read_threads", -1))
-    if read_threads < 0:
-        read_threads = 0 if config.data.get("in_memory", False) else MAPPED_READ_THREADS
+    read_threads = int(config.data.get("read_threads", 0))
     loader = pipeline.make_loader(source, batch_size=local_bs, shuffle=True, seed=config.seed,
                                   num_epochs=None, shard_index=pindex, shard_count=pcount,
                                   worker_count=config.data.worker_count,

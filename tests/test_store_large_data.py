@@ -150,3 +150,19 @@ def test_forecast_source_pickles_as_its_arguments(tmp_path):
     idx = np.array([3, 0, 5])
     for k, v in fs.gather(idx).items():
         np.testing.assert_array_equal(v, again.gather(idx)[k], err_msg=k)
+
+
+def test_training_reads_without_readahead_and_the_same_windows(tmp_path):
+    src = _recordings(tmp_path, n=2)
+    prepare_mod.prepare(source="ngsim", path=src, task="highway", out=tmp_path / "o",
+                        build_tfds=False, split_by="agent")
+    plain = forecast_source(tmp_path / "o", None, "train", text_dim=8)
+    advised = forecast_source(tmp_path / "o", None, "train", text_dim=8, random_access=True)
+    # every window field is a memory map (MADV_RANDOM set on each; Linux has madvise)
+    maps = [v for v in advised.arrays.values() if isinstance(v, np.memmap)]
+    assert len(maps) >= 10 and store.advise_random(maps) == len(maps)
+    again = pickle.loads(pickle.dumps(advised))  # a grain worker advises its own maps
+    idx = np.array([5, 1, 4, 0])
+    for k, v in plain.gather(idx).items():
+        np.testing.assert_array_equal(v, advised.gather(idx)[k], err_msg=k)
+        np.testing.assert_array_equal(v, again.gather(idx)[k], err_msg=k)

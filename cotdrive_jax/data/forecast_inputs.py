@@ -139,10 +139,13 @@ def _feature_dim(text_dir: str | Path, slug: str | None) -> int:
 
 def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split: str, *,
                     slug: str | None = None, text_dim: int | None = None,
-                    all_fields: bool = False) -> dict[str, np.ndarray]:
+                    all_fields: bool = False,
+                    random_access: bool = False) -> dict[str, np.ndarray]:
     """The split's model fields (every field with `all_fields`) plus text_feat/text_valid.
 
     text_dir None: no language input (text_valid all False, zeros of `text_dim`).
+    random_access: the memory maps (windows and features) will be read in random order
+    (training batches): readahead off (`store.advise_random`).
     """
     arrays = store.load_split(windows_dir, split)
     n = len(arrays["lat"])
@@ -154,6 +157,8 @@ def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split:
         out["text_valid"] = np.zeros(n, bool)
     else:
         out["text_feat"], out["text_valid"] = text_features(text_dir, split, n, slug=slug)
+    if random_access:
+        store.advise_random([*out.values(), getattr(out["text_feat"], "table", None)])
     return out
 
 
