@@ -6,6 +6,7 @@ layout and units, so the readers are tested against the formats as published.
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -340,3 +341,13 @@ def have_sumo() -> bool:
     except sumo_scenarios.SumoNotFoundError:
         return False
     return True
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Terminate a server the test started; kill it if it does not exit in `timeout` s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

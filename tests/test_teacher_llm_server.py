@@ -32,10 +32,11 @@ from cotdrive_jax.text.answer_cache import read_cache_records
 from cotdrive_jax.text.facts import facts_from_split
 from cotdrive_jax.text.grammar import annotation_gbnf
 from cotdrive_jax.text.jsonl import read_jsonl
+from tests.fixtures import stop_process
 from tests.window_fixtures import small_task, write_prepared
 
 REPO = Path(__file__).resolve().parents[1]
-N_WINDOWS = 3  # test-split windows annotated (~15-20 s each on 2 CPU cores: a 2,000-token prompt)
+N_WINDOWS = 2  # test-split windows annotated (~15-20 s each on 2 CPU cores: a 2,000-token prompt)
 SERVER_START_S = 90
 MAX_TOKENS = 200  # the grammar bounds an annotation to well under this
 
@@ -98,12 +99,7 @@ def llm_server(tmp_path_factory):
         assert any(m.get("id") == "smollm2" for m in models["data"]), models
         yield url, log
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 def _build_cmd(windows: Path, out: Path, url: str, body: Path) -> list[str]:

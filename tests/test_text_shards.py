@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 
 import numpy as np
@@ -13,31 +12,16 @@ from cotdrive_jax.lm import sft_data
 from cotdrive_jax.text import build_dataset as bd
 from cotdrive_jax.text import features as F
 from cotdrive_jax.text.jsonl import read_jsonl
+from tests.fake_encoder import FakeEncoder
 from tests.window_fixtures import small_task, write_prepared
 
 COUNTS = {"train": 14, "val": 5, "test": 6}
 SPLITS = tuple(COUNTS)
 
 
-class HashEncoder:
-    """Deterministic vectors from the text's hash; picklable (for --workers); counts the
-    texts it is asked for."""
-
-    def __init__(self, *, hidden=5, fail_after=None):
-        self.model_id, self.pool, self.hidden_size = "hash@0", "max", hidden
-        self.seen: list[str] = []
-        self.fail_after, self.calls = fail_after, 0
-
-    def vector(self, text: str) -> np.ndarray:
-        seed = int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
-        return np.random.default_rng(seed).normal(size=self.hidden_size).astype(np.float32)
-
-    def encode(self, texts, *, batch_size=64, on_batch=None):
-        if self.fail_after is not None and self.calls >= self.fail_after:
-            raise KeyboardInterrupt("killed")
-        self.calls += 1
-        self.seen.extend(texts)
-        return np.stack([self.vector(t) for t in texts])
+def HashEncoder(**kw) -> FakeEncoder:  # noqa: N802 (reads as the class it builds)
+    """The shared fake encoder under this file's id and size (picklable for --workers)."""
+    return FakeEncoder(model_id="hash@0", hidden=5, **kw)
 
 
 @pytest.fixture(scope="module")

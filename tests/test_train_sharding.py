@@ -1,10 +1,10 @@
-"""Data-parallel training on 2 and 4 fake CPU devices gives the 1-device losses.
+"""Data-parallel training on 4 fake CPU devices gives the 1-device losses.
 
 One subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4 (set before jax
-is imported) trains the same tiny run over meshes of the first 2 and of all 4 devices
-(config.train.devices) through the real loop, steps issued back to back (DESIGN.md 9:
-the loop waits for each step, so no rendezvous hang); the 1-device reference runs in the
-test process.
+is imported) trains the same tiny run over a mesh of all 4 devices (config.train.devices)
+through the real loop, steps issued back to back (DESIGN.md 9: the loop waits for each
+step, so no rendezvous hang); the 1-device reference runs in the test process. (2
+devices in one process are the reference of tests/test_distributed.py.)
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     data, work = Path(sys.argv[1]), Path(sys.argv[2])
     out = {}
-    for n in (2, 4):
+    for n in (4,):
         c = tiny_config(data, **{"train.devices": n, **OVERRIDES})
         s = train_and_evaluate(c, work / f"d{n}")
         out[n] = {"loss": [r["loss"] for r in rows(work / f"d{n}", "train")],
@@ -51,7 +51,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_two_and_four_devices_match_one(tmp_path, compile_cache):  # noqa: F811
+def test_four_devices_match_one(tmp_path, compile_cache):  # noqa: F811
     from cotdrive_jax.train import train_and_evaluate
 
     data = make_data(tmp_path / "data")
@@ -68,7 +68,7 @@ def test_two_and_four_devices_match_one(tmp_path, compile_cache):  # noqa: F811
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = json.loads(lines[0][len("RESULT "):])
     assert one["devices"] == 1 and len(one["loss"]) == 8
-    for n in ("2", "4"):
+    for n in ("4",):
         assert out[n]["devices"] == int(n)
         np.testing.assert_allclose(out[n]["loss"], one["loss"], rtol=2e-4, atol=2e-5)
         np.testing.assert_allclose(out[n]["traj_nll"], one["traj_nll"], rtol=2e-4, atol=2e-5)

@@ -29,6 +29,7 @@ from cotdrive_jax.text.jsonl import read_jsonl, write_jsonl
 from cotdrive_jax.view import __main__ as view_main
 from cotdrive_jax.view import data as view_data
 from cotdrive_jax.view.app import Viewer, write_static
+from tests.fixtures import stop_process
 from tests.window_fixtures import lane_markings_for, small_task, write_prepared
 
 REPO = Path(__file__).resolve().parents[1]
@@ -311,8 +312,4 @@ def test_browser_shows_scene_modes_and_text(tmp_path):
             assert "turn 1: background" in other.locator(".view-teacher").inner_text()
             browser.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)

@@ -15,20 +15,7 @@ log = logging.getLogger(__name__)
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """Every record of a finished file; a bad line is an error naming file and line."""
-    path = Path(path)
-    out = []
-    with path.open("rb") as f:
-        for line_no, raw in enumerate(f, 1):
-            if not raw.strip():
-                continue
-            try:
-                rec = json.loads(raw)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}:{line_no}: not a JSON record ({e.msg})") from e
-            if not isinstance(rec, dict):
-                raise ValueError(f"{path}:{line_no}: expected a JSON object")
-            out.append(rec)
-    return out
+    return [rec for _, rec, _ in iter_jsonl(path)]
 
 
 def iter_jsonl(path: str | os.PathLike, *, raw: bool = False
