@@ -19,8 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cotdrive_jax.data import forecast_inputs, pipeline  # noqa: E402
@@ -39,7 +37,7 @@ def main(argv=None) -> None:
     arrays = forecast_inputs.forecast_arrays(args.windows, None, "train", text_dim=384,
                                              random_access=not args.readahead)
     if args.in_memory:
-        arrays = {k: np.array(v) if isinstance(v, np.memmap) else v for k, v in arrays.items()}
+        arrays = forecast_inputs.in_memory(arrays)
     loader = pipeline.make_loader(pipeline.ArraySource(arrays), batch_size=args.batch_size,
                                   shuffle=True, seed=0, num_epochs=None, shard_index=0,
                                   shard_count=1, prefetch=2, read_threads=args.read_threads)

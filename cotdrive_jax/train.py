@@ -337,8 +337,7 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
         folders["windows"], folders["text"], "train", slug=folders["slug"],
         text_dim=config.model.get("text_dim", 384), random_access=True)
     if config.data.get("in_memory", False):
-        source = pipeline.ArraySource({k: np.array(v) if isinstance(v, np.memmap) else v
-                                       for k, v in source.arrays.items()})
+        source = pipeline.ArraySource(forecast_inputs.in_memory(source.arrays))
     config = resolve_config(config, task, source.arrays["text_feat"].shape[1])
     if lead:
         save_config(config, workdir)

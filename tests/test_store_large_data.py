@@ -152,12 +152,18 @@ def test_forecast_source_pickles_as_its_arguments(tmp_path):
         np.testing.assert_array_equal(v, again.gather(idx)[k], err_msg=k)
 
 
-def test_training_reads_without_readahead_and_the_same_windows(tmp_path):
+def test_training_reads_without_readahead_and_the_same_windows(tmp_path, monkeypatch):
     src = _recordings(tmp_path, n=2)
     prepare_mod.prepare(source="ngsim", path=src, task="highway", out=tmp_path / "o",
                         build_tfds=False, split_by="agent")
+    advised_counts = []
+    real = store.advise_random
+    monkeypatch.setattr(store, "advise_random",
+                        lambda arrays: advised_counts.append(real(arrays)) or advised_counts[-1])
     plain = forecast_source(tmp_path / "o", None, "train", text_dim=8)
+    assert advised_counts == []  # readahead stays on unless asked
     advised = forecast_source(tmp_path / "o", None, "train", text_dim=8, random_access=True)
+    assert len(advised_counts) == 1 and advised_counts[0] >= 10  # every window field
     # every window field is a memory map (MADV_RANDOM set on each; Linux has madvise)
     maps = [v for v in advised.arrays.values() if isinstance(v, np.memmap)]
     assert len(maps) >= 10 and store.advise_random(maps) == len(maps)

@@ -93,13 +93,6 @@ class ContentKeys:
         return sorted(out, key=lambda d: d["dropped"])
 
 
-def find_duplicates(table: TrackTable) -> list[dict]:
-    """[{"dropped": rec, "copy_of": rec, "contained": share}] for each copy found."""
-    keys = ContentKeys()
-    keys.add(table)
-    return keys.find()
-
-
 def drop_recordings(table: TrackTable, recordings) -> TrackTable:
     """The table without `recordings` (meta keeps its per-recording maps whole)."""
     if not len(recordings):

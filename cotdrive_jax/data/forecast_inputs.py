@@ -162,6 +162,12 @@ def forecast_arrays(windows_dir: str | Path, text_dir: str | Path | None, split:
     return out
 
 
+def in_memory(arrays: dict) -> dict:
+    """The memory-mapped window fields copied into memory (features stay read on demand:
+    a 384-d table of 6M windows is 9 GB)."""
+    return {k: np.array(v) if isinstance(v, np.memmap) else v for k, v in arrays.items()}
+
+
 class ForecastSource(ArraySource):
     """An ArraySource over `forecast_arrays(...)`: memory-mapped window fields and text
     features read on demand. It pickles as its arguments, so a grain worker process

@@ -191,7 +191,6 @@ def _tracks_per_recording(table: TrackTable) -> dict[int, int]:
 def _chunks(spill: TrackSpill, spec, chunk_rows: int, drop: list, path: Path):
     """The spill's tables, `drop` recordings left out, regrouped into whole recordings
     of about `chunk_rows` task-rate rows per chunk."""
-    per_task_row = None
     held, rows = [], 0.0
     for table in spill:
         if drop:

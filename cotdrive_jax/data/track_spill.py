@@ -29,7 +29,6 @@ class TrackSpill:
     def __init__(self, root: str | Path, *, memory_rows: int = MEMORY_ROWS):
         self.root = Path(root)
         self.memory_rows = memory_rows
-        self._held: list[TrackTable] = []
         self._held_rows = 0
         self._entries: list[tuple[Path, dict] | TrackTable] = []
         self._written = 0
@@ -47,9 +46,6 @@ class TrackSpill:
             self.spilled = True
             self._entries = [self._write(t) if isinstance(t, TrackTable) else t
                              for t in self._entries]
-
-    def __len__(self) -> int:
-        return len(self._entries)
 
     def __iter__(self) -> Iterator[TrackTable]:
         for entry in self._entries:
