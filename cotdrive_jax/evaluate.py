@@ -10,6 +10,12 @@ and AVG; urban ADE/FDE per agent type and WSADE/WSFDE; then minADE_k / minFDE_k 
 the k most probable modes. The model and the constant-velocity baseline go through the
 same ForecastMetrics code. Scores use the most probable mode (never the true maneuver).
 
+    python -m cotdrive_jax.evaluate --pretrained DIR --windows W [--text T] [--out O]
+
+scores a pretrained folder (cotdrive_jax/pretrained.py) instead, on prepared windows W
+with the text dataset T (features of the encoder DIR/config.json names; without --text,
+the training text folder, else no annotations), writing to O (default DIR/eval).
+
 Writes WORKDIR/eval/{split}.json (both results, the table, the checkpoint used) and
 WORKDIR/eval/{split}_window<i>.png: the target's history and neighbours, the ground-truth
 future, every mode's mean (line width by probability) with 1-sigma ellipses of the most
@@ -284,21 +290,32 @@ def min_k_table(results: dict[str, dict], k: int) -> str:
     return markdown_table(rows)
 
 
-def evaluate(workdir: str | Path, split: str = "test", *, which: str = "best",
+def evaluate(workdir: str | Path | None, split: str = "test", *, which: str = "best",
              batch_size: int | None = None, figures: int | None = None,
              top_k: int | None = None, windows: str | None = None, text: str | None = None,
-             print_table: bool = True) -> dict:
-    """Score `split` with the workdir's best (or newest) checkpoint; returns the JSON dict."""
+             print_table: bool = True, pretrained: str | Path | None = None,
+             out_dir: str | Path | None = None) -> dict:
+    """Score `split` with the workdir's best (or newest) checkpoint, or with the
+    `pretrained` folder (workdir None); writes to `out_dir` (default WORKDIR/eval or
+    PRETRAINED/eval); returns the JSON dict."""
     from cotdrive_jax import train as train_lib
     from cotdrive_jax.metrics import format_table
 
-    workdir = Path(workdir)
-    config, graphdef, params, rest, info = restore_model(workdir, which=which)
-    if windows:
-        config.data.windows = windows
-    if text:
-        config.data.text = text
-        config.language.source = "teacher"
+    if pretrained is not None:
+        from cotdrive_jax import pretrained as pretrained_lib
+
+        config, graphdef, params, rest, info = pretrained_lib.restore(
+            pretrained, windows=windows, text=text, score_without_text=True)
+        eval_dir = Path(out_dir) if out_dir else Path(pretrained) / "eval"
+    else:
+        workdir = Path(workdir)
+        config, graphdef, params, rest, info = restore_model(workdir, which=which)
+        if windows:
+            config.data.windows = windows
+        if text:
+            config.data.text = text
+            config.language.source = "teacher"
+        eval_dir = Path(out_dir) if out_dir else workdir / "eval"
     folders = train_lib.data_folders(config)
     task = forecast_inputs.task_of(folders["windows"])
     arrays = forecast_inputs.forecast_arrays(folders["windows"], folders["text"], split,
@@ -316,8 +333,8 @@ def evaluate(workdir: str | Path, split: str = "test", *, which: str = "best",
               "text_annotated": float(np.mean(arrays["text_valid"])),
               "model": out["model"], "constant_velocity": out["constant_velocity"],
               "loss": out["loss"], "seconds": out["seconds"], "top_k": runner.k,
-              "table": table, "min_k_table": mink, "workdir": str(workdir)}
-    eval_dir = workdir / "eval"
+              "table": table, "min_k_table": mink,
+              "workdir": None if workdir is None else str(workdir)}
     nfig = config.eval.get("figures", 4) if figures is None else figures
     if jax.process_index() == 0:
         full = forecast_inputs.forecast_arrays(folders["windows"], folders["text"], split,
@@ -392,7 +409,12 @@ def evaluate_text_sources(workdir: str | Path, texts: dict[str, str | Path], *,
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--workdir", required=True, help="a cotdrive_jax.train workdir")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--workdir", help="a cotdrive_jax.train workdir")
+    src.add_argument("--pretrained", help="a pretrained folder (python -m cotdrive_jax."
+                     "pretrained): config.json + model.safetensors")
+    p.add_argument("--out", default=None, help="eval folder (default WORKDIR/eval or "
+                   "PRETRAINED/eval)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--checkpoint", default="best", choices=("best", "latest"))
     p.add_argument("--batch-size", type=int, default=None)
@@ -405,7 +427,8 @@ def main(argv=None) -> None:
     cli_logging.setup()
     try:
         evaluate(args.workdir, args.split, which=args.checkpoint, batch_size=args.batch_size,
-                 figures=args.figures, top_k=args.top_k, windows=args.windows, text=args.text)
+                 figures=args.figures, top_k=args.top_k, windows=args.windows, text=args.text,
+                 pretrained=args.pretrained, out_dir=args.out)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e

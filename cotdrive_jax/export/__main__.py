@@ -1,6 +1,7 @@
 """Export a training workdir's checkpoint as a PyTorch model folder.
 
     python -m cotdrive_jax.export --workdir TRAIN_WORKDIR --out DIR [--checkpoint best|latest]
+    python -m cotdrive_jax.export --pretrained PRETRAINED_DIR --out DIR
 
 Writes DIR/model.pt, model.safetensors, config.json, torch_model.py, torch_layers.py,
 torch_ensemble.py, verify.json and README.md (export/workdir.py), after checking the
@@ -16,7 +17,10 @@ import sys
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m cotdrive_jax.export",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--workdir", required=True, help="a cotdrive_jax.train workdir")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--workdir", help="a cotdrive_jax.train workdir")
+    src.add_argument("--pretrained", help="a pretrained folder (python -m "
+                     "cotdrive_jax.pretrained)")
     p.add_argument("--out", required=True, help="export folder (replaced if an earlier export)")
     p.add_argument("--checkpoint", default="best", choices=("best", "latest"))
     p.add_argument("--windows", type=int, default=64, help="test windows to verify on")
@@ -28,12 +32,13 @@ def main(argv=None) -> None:
     quiet_libraries()
     try:
         res = export_workdir(args.workdir, args.out, which=args.checkpoint,
-                             windows=args.windows)
+                             windows=args.windows, pretrained=args.pretrained)
     except (FileNotFoundError, FileExistsError, ValueError, KeyError, ParityError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e
     ver, src = res["verify"], res["config"]["source"]
-    print(f"exported {args.workdir} ({src['checkpoint']} checkpoint, step {src['step']}) "
+    print(f"exported {args.workdir or args.pretrained} ({src['checkpoint']} checkpoint, "
+          f"step {src['step']}) "
           f"-> {res['out']}")
     print(f"verified on {ver['windows']} ({ver['dtype']}): max |torch - jax|")
     for k, row in ver["outputs"].items():

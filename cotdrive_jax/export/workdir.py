@@ -164,13 +164,22 @@ def _metrics(out: dict, arrays: dict, task, k: int) -> dict:
     return {k: v for k, v in m.result().items() if isinstance(v, int | float)}
 
 
-def export_workdir(workdir: str | Path, out: str | Path, *, which: str = "best",
-                   windows: int = 64) -> dict:
-    """Write the export folder `out` from `workdir` (module docstring); returns the report."""
+def export_workdir(workdir: str | Path | None, out: str | Path, *, which: str = "best",
+                   windows: int = 64, pretrained: str | Path | None = None) -> dict:
+    """Write the export folder `out` from `workdir`, or from the `pretrained` folder
+    (cotdrive_jax/pretrained.py; workdir None), as the module docstring says; returns the
+    report."""
     from cotdrive_jax import evaluate
 
     _check_replaceable_export(Path(out))  # before the minutes of restoring and verifying
-    config, graphdef, params, rest, info = evaluate.restore_model(workdir, which=which)
+    if pretrained is not None:
+        from cotdrive_jax import pretrained as pretrained_lib
+
+        config, graphdef, params, rest, info = pretrained_lib.restore(pretrained)
+        where = {"pretrained": str(Path(pretrained).resolve())}
+    else:
+        config, graphdef, params, rest, info = evaluate.restore_model(workdir, which=which)
+        where = {"workdir": str(Path(workdir).resolve())}
     state = convert.torch_state_dict(params, config.model)
     module = tm.TorchForecaster(config.model)
     module.load_state_dict(state, strict=True)
@@ -178,14 +187,14 @@ def export_workdir(workdir: str | Path, out: str | Path, *, which: str = "best",
     report = verify(config, graphdef, params, rest, module, windows=windows)
     bad = {k: v for k, v in report["outputs"].items() if v["excess"] > 0}
     if bad and config.model.dtype == "float32":
-        raise ParityError(f"{workdir}: the torch twin differs from the JAX model beyond "
-                          f"{ATOL} + {RTOL} |x| on {report['windows']}: {bad}")
+        raise ParityError(f"{next(iter(where.values()))}: the torch twin differs from the JAX "
+                          f"model beyond {ATOL} + {RTOL} |x| on {report['windows']}: {bad}")
     meta = {
         "format": FORMAT, "class": "TorchForecaster", "module": "torch_model.py",
         "model": convert.config_json(config),
         "task": {k: config.model[k] for k in ("hist_steps", "fut_steps", "num_agents",
                                                "num_features", "text_dim")},
-        "source": {"workdir": str(Path(workdir).resolve()), **_plain(info)},
+        "source": {**where, **_plain(info)},
         "exported": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
         "num_parameters": int(sum(v.numel() for v in state.values())),
@@ -217,6 +226,7 @@ def _table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
 def readme(meta: dict, report: dict) -> str:
     """README.md of an export: the files, loading with torch alone, inputs and outputs."""
     src, task = meta["source"], meta["task"]
+    origin = src.get("workdir") or src.get("pretrained")
     worst = max(v["max_abs_diff"] for v in report["outputs"].values())
     files = _table(("file", "what"), [
         ("`model.safetensors`, `model.pt`",
@@ -241,7 +251,7 @@ def readme(meta: dict, report: dict) -> str:
     ])
     return f"""# CoT-Drive forecaster for PyTorch
 
-Exported by `python -m cotdrive_jax.export` from `{src['workdir']}` ({src.get('checkpoint')}
+Exported by `python -m cotdrive_jax.export` from `{origin}` ({src.get('checkpoint')}
 checkpoint, step {src.get('step')}) on {meta['exported']} with torch {meta['torch_version']};
 {meta['num_parameters']:,} parameters.
 

@@ -12,6 +12,10 @@ Outputs, all float32 (also with dtype="bfloat16"):
   lat_log_prob (B, num_lat), lon_log_prob (B, num_lon)  log P_bar (uniform for "0")
   member_lat_log_prob (Q, B, num_lat), member_lon_log_prob (Q, B, num_lon)  per member
   entropy (B,)  H_bar (ensemble.py)
+
+Pretrained folders (config.json + model.safetensors + README.md, model/pretrained.py):
+    model.save_pretrained("out/forecaster")
+    model = Forecaster.from_pretrained("out/forecaster")
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from flax import nnx
 
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.model import config as config_lib
+from cotdrive_jax.model import pretrained as pretrained_lib
 from cotdrive_jax.model.crossmodal import CrossModal
 from cotdrive_jax.model.decoder import TrajectoryDecoder
 from cotdrive_jax.model.ensemble import ManeuverEnsemble, MLPClassifier, aggregate
@@ -78,6 +83,21 @@ class Forecaster(nnx.Module):
                                     out["entropy"][:, None]], -1)
         out["traj"] = self.decoder(f_c, cond, cv_anchor(batch, cfg))
         return {k: v.astype(jnp.float32) for k, v in out.items()}
+
+    @classmethod
+    def from_pretrained(cls, folder) -> Forecaster:
+        """The model of a pretrained folder (model/pretrained.py), every variable loaded;
+        a missing, extra or misshapen tensor is a ValueError naming it."""
+        cfg = pretrained_lib.model_config(pretrained_lib.read_config(folder))
+        tensors = pretrained_lib.read_tensors(folder)
+        graphdef, state = nnx.split(nnx.eval_shape(lambda: cls(cfg, rngs=nnx.Rngs(0))))
+        return nnx.merge(graphdef, pretrained_lib.fill_state(state, tensors))
+
+    def save_pretrained(self, folder, *, meta: dict | None = None,
+                        card: str | None = None):
+        """Write config.json + model.safetensors (+ README.md `card`) to `folder`; `meta`:
+        more config.json keys (cotdrive_jax.pretrained adds task, text encoder, source)."""
+        return pretrained_lib.save(folder, self.cfg, nnx.state(self), meta=meta, card=card)
 
     def forecast_text(self, batch: dict, texts, encoder, **kw) -> dict:
         """Forward pass from raw annotation strings (encoded here with the frozen encoder)."""
