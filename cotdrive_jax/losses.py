@@ -3,7 +3,8 @@
 Units: positions, means and standard deviations are metres in the target frame; losses are
 nats. Trajectory parameters are the decoder's `traj` array, last axis
 (mu_x, mu_y, sigma_x, sigma_y, rho), for every maneuver mode; mode index
-m = lat * num_lon + lon (model contract).
+m = lat * num_lon + lon (model contract). `distillation_loss` is stage 1's: the student
+LM's token loss, nats per target token.
 
 Conventions (ours, where the paper leaves them open):
 - The bivariate Gaussian NLL keeps log(2 pi) and the correct cross term
@@ -22,6 +23,7 @@ Conventions (ours, where the paper leaves them open):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,9 @@ def bivariate_nll(*, params, target):
     params (..., 5): mu_x, mu_y (m), sigma_x, sigma_y (m), rho; target (..., 2) x, y (m).
     Returns (...):
         log(2 pi sx sy sqrt(1 - rho^2))
-        + [dx^2/sx^2 - 2 rho dx dy / (sx sy) + dy^2/sy^2] / (2 (1 - rho^2)).
+        + [dx^2/sx^2 - 2 rho dx dy / (sx sy) + dy^2/sy^2] / (2 (1 - rho^2)),
+    dx = x - mu_x, dy = y - mu_y, with sx, sy floored at SIGMA_MIN and rho clipped to
+    [-RHO_MAX, RHO_MAX].
     """
     params = jnp.asarray(params, jnp.float32)
     target = jnp.asarray(target, jnp.float32)
@@ -186,3 +190,73 @@ def stage2_loss(*, outputs, batch, alpha: float = ALPHA, num_lon: int):
                   "lat_ce": lat_ce, "lon_ce": lon_ce, "member_ce": member_ce,
                   "lat_acc": _accuracy(lat_lp, lat, window_ok),
                   "lon_acc": _accuracy(lon_lp, lon, window_ok)}
+
+
+# --------------------------------------------------------------------------- stage 1
+
+
+class DistillationLoss(NamedTuple):
+    """distillation_loss's parts: total, ce, kd (nats per target token, or sums with
+    reduction="sum") and count (the sum of the weights, the number of target tokens)."""
+
+    total: jax.Array
+    ce: jax.Array
+    kd: jax.Array
+    count: jax.Array
+
+
+def distillation_loss(*, logits, targets, weights, teacher_logits=None,
+                      temperature: float = 1.0, kd_weight: float = 0.0,
+                      reduction: str = "mean") -> DistillationLoss:
+    """Token cross-entropy plus an optional soft-target KD term (Hinton et al. 2015), nats.
+
+    logits (..., V) the student's; targets (...) int token ids; weights (...) the loss mask
+    (1 = a target token, 0 = ignored; other values scale the token); teacher_logits
+    (..., V) on the same tokens, or None. With z_i, t_i the student's and teacher's logits
+    at token i, w_i its weight, T = temperature, a = kd_weight (Python floats):
+        ce_i  = logsumexp(z_i) - z_i[target_i]                  (the token NLL)
+        kd_i  = T^2 KL(softmax(t_i / T) || softmax(z_i / T))
+              = T^2 sum_v p_iv (log p_iv - log q_iv),   p = softmax(t/T), q = softmax(z/T)
+        N     = max(sum_i w_i, 1)
+        ce    = sum_i w_i ce_i / N,   kd = sum_i w_i kd_i / N   (per target token means)
+        total = (1 - a) ce + a kd      (teacher given)
+        total = ce, kd = 0             (no teacher: plain SFT, paper eq. 10)
+    The T^2 keeps the KD gradient's size roughly independent of T (Hinton et al.); the
+    teacher is a constant (stop_gradient). float32 arithmetic. reduction="sum" gives the
+    sums over the tokens (no division by N) for a caller that adds them over chunks of a
+    sequence and divides by max(count, 1) itself. Ignored tokens' logits must be finite
+    (they are multiplied by 0).
+    """
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"reduction={reduction!r}: choose 'mean' or 'sum'")
+    kd_weight, temperature = float(kd_weight), float(temperature)
+    if not 0.0 <= kd_weight <= 1.0 or not temperature > 0.0:
+        raise ValueError(f"kd_weight={kd_weight} must be in [0, 1] and temperature="
+                         f"{temperature} > 0")
+    logits = jnp.asarray(logits, jnp.float32)
+    w = jnp.asarray(weights, jnp.float32)
+    lse = jax.nn.logsumexp(logits, axis=-1)
+    picked = jnp.take_along_axis(logits, jnp.asarray(targets, jnp.int32)[..., None],
+                                 axis=-1)[..., 0]
+    ce = jnp.sum((lse - picked) * w)
+    count = jnp.sum(w)
+    if teacher_logits is None:
+        if kd_weight:
+            raise ValueError(f"kd_weight={kd_weight} needs teacher_logits")
+        total, kd = ce, jnp.zeros((), jnp.float32)
+    else:
+        teacher_logits = jax.lax.stop_gradient(jnp.asarray(teacher_logits, jnp.float32))
+        if teacher_logits.shape != logits.shape:
+            raise ValueError(f"teacher logits {teacher_logits.shape} and student logits "
+                             f"{logits.shape} differ (vocabularies {teacher_logits.shape[-1]} "
+                             f"and {logits.shape[-1]}): KD needs the same tokens")
+        log_p = jax.nn.log_softmax(teacher_logits / temperature, axis=-1)
+        log_q = jax.nn.log_softmax(logits / temperature, axis=-1)
+        p = jnp.exp(log_p)
+        kl = jnp.sum(jnp.where(p > 0, p * (log_p - log_q), 0.0), axis=-1)
+        kd = temperature * temperature * jnp.sum(kl * w)
+        total = (1.0 - kd_weight) * ce + kd_weight * kd
+    if reduction == "mean":
+        n = jnp.maximum(count, 1.0)
+        total, ce, kd = total / n, ce / n, kd / n
+    return DistillationLoss(total=total, ce=ce, kd=kd, count=count)

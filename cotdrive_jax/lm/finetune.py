@@ -6,7 +6,11 @@
 The loss is the paper's eq. 10, the mean token NLL over the merged prompt + answer
 sequence (the chat of user = record["prompt"], assistant = record["annotation"]; with
 `data.answer_only` only the answer's tokens count), averaged over the batch's target
-tokens. Optimiser: optax AdamW (paper: lr 2e-5, weight decay 0.01 on matrices only, as
+tokens (losses.distillation_loss). With `teacher_lm` (an HF folder or .gguf of the same
+vocabulary; off by default) it adds soft-target KD on the same tokens: (1 - kd.weight)
+NLL + kd.weight T^2 KL(softmax(teacher/T) || softmax(student/T)), T = kd.temperature;
+the teacher is frozen (a step argument, not optimised); validation reports the NLL alone.
+Optimiser: optax AdamW (paper: lr 2e-5, weight decay 0.01 on matrices only, as
 transformers' Trainer; batch 8; 10 epochs), linear decay to 0 over the nominal run (the
 Trainer default) after optional warmup, gradient clipping at 1.0. Parameters are float32
 masters; the forward runs in `train.dtype` (bfloat16 in the paper config) with float32
@@ -14,15 +18,17 @@ accumulation, norms, softmax and loss.
 
 One jitted step per sequence-length bucket (sft_data): a pure function of (params,
 optimiser state, batch). Memory: each decoder layer is rematerialised (`train.remat`)
-and the output head + NLL run over chunks of `train.loss_chunk` positions, so a batch of
-8 x 2500 tokens never holds (B, L, 49152) float32 logits at once.
+and the output head + loss run over chunks of `train.loss_chunk` positions (the teacher's
+head too), so a batch of 8 x 2500 tokens never holds (B, L, 49152) float32 logits at once
+(a chunk holds a few (B, loss_chunk, V) float32 arrays, more with a teacher).
 
 Workdir layout:
     checkpoints/            orbax CheckpointManager: parameters + optimiser state (as
                             leaves), and a JSON item with the step, epoch, batch (data
                             position) and the fingerprint of config + data
     metrics.jsonl           one record per step ({"kind": "train", step, epoch, loss,
-                            tokens, lr, grad_norm}) and per validation ({"kind": "val"})
+                            tokens, lr, grad_norm; ce and kd with a teacher) and per
+                            validation ({"kind": "val"})
     loss_curves.png         train (per step) and validation (per epoch) loss vs epoch,
                             the paper's Fig. 4
     student/                the fine-tuned student as an HF folder (LM-CORE's save_hf +
@@ -63,6 +69,7 @@ from cotdrive_jax import cli_logging
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import atomic_dir, write_json
 from cotdrive_jax.lm import sft_data
+from cotdrive_jax.losses import DistillationLoss, distillation_loss
 from cotdrive_jax.text.jsonl import JsonlAppender, repair_tail, write_jsonl
 
 log = logging.getLogger(__name__)
@@ -117,36 +124,42 @@ def _hidden(model, ids, mask, dtype, remat: bool):
     return model.norm(x)
 
 
-def _nll_sum(model, h, targets, weights, dtype, chunk: int):
-    """(sum of weighted token NLL, sum of weights) with logits built `chunk` positions at a
-    time (each chunk recomputed in the backward pass)."""
+def _loss_sums(model, h, targets, weights, dtype, chunk: int, teacher=None, teacher_h=None,
+               **kd) -> DistillationLoss:
+    """distillation_loss's sums over the target tokens (and the weight sum), with the
+    student's (and teacher's) logits built `chunk` positions at a time (each chunk
+    recomputed in the backward pass)."""
     import jax
     import jax.numpy as jnp
 
-    b, t, d = h.shape
+    b, t, _ = h.shape
     chunk = max(1, min(chunk, t))
     n = -(-t // chunk)
-    pad = n * chunk - t
-    if pad:
-        h = jnp.pad(h, ((0, 0), (0, pad), (0, 0)))
-        targets = jnp.pad(targets, ((0, 0), (0, pad)))
-        weights = jnp.pad(weights, ((0, 0), (0, pad)))
-    xs = (h.reshape(b, n, chunk, d).swapaxes(0, 1), targets.reshape(b, n, chunk).swapaxes(0, 1),
-          weights.reshape(b, n, chunk).swapaxes(0, 1))
 
-    def body(total, x):
-        hc, tc, wc = x
-        logits = model.logits(hc, dtype=dtype)  # float32 (B, chunk, V)
-        lse = jax.nn.logsumexp(logits, axis=-1)
-        picked = jnp.take_along_axis(logits, tc[..., None], axis=-1)[..., 0]
-        return total + jnp.sum((lse - picked) * wc), None
+    def split(x):  # (B, T, ...) -> (n, B, chunk, ...), zero-padded
+        x = jnp.pad(x, [(0, 0), (0, n * chunk - t)] + [(0, 0)] * (x.ndim - 2))
+        return x.reshape(b, n, chunk, *x.shape[2:]).swapaxes(0, 1)
 
-    total, _ = jax.lax.scan(jax.checkpoint(body), jnp.zeros((), jnp.float32), xs)
-    return total, jnp.sum(weights)
+    xs = (split(h), split(targets), split(weights),
+          None if teacher_h is None else split(teacher_h))
+
+    def body(acc, x):
+        hc, tc, wc, thc = x
+        part = distillation_loss(
+            logits=model.logits(hc, dtype=dtype), targets=tc, weights=wc, reduction="sum",
+            teacher_logits=None if thc is None else teacher.logits(thc, dtype=dtype), **kd)
+        return acc + jnp.stack(part[:3]), None
+
+    acc, _ = jax.lax.scan(jax.checkpoint(body), jnp.zeros(3, jnp.float32), xs)
+    return DistillationLoss(*acc, count=jnp.sum(weights))
 
 
-def make_loss_fn(graphdef, rest, *, dtype: str, remat: bool, chunk: int):
-    """loss(params, batch) -> (mean token NLL, (NLL sum, target count))."""
+def make_loss_fn(graphdef, rest, *, dtype: str, remat: bool, chunk: int, teacher=None,
+                 kd_weight: float = 0.0, temperature: float = 1.0):
+    """loss(params, batch, teacher_state=None) -> (mean loss per target token, the
+    DistillationLoss of sums). `teacher` is the teacher's graphdef: with it and its
+    state (frozen: an argument, stop_gradient) the loss adds the KD term."""
+    import jax
     import jax.numpy as jnp
     from flax import nnx
 
@@ -154,13 +167,18 @@ def make_loss_fn(graphdef, rest, *, dtype: str, remat: bool, chunk: int):
 
     dt = as_dtype(dtype)
 
-    def loss_fn(params, batch):
+    def loss_fn(params, batch, teacher_state=None):
         model = nnx.merge(graphdef, params, rest)
         ids, mask = batch["input_ids"], batch["attention_mask"]
         h = _hidden(model, ids, mask, dt, remat)
-        total, count = _nll_sum(model, h[:, :-1], ids[:, 1:], batch["loss_mask"][:, 1:],
-                                dt, chunk)
-        return total / jnp.maximum(count, 1.0), (total, count)
+        kd, th = {}, None
+        if teacher_state is not None:
+            kd = {"teacher": nnx.merge(teacher, jax.lax.stop_gradient(teacher_state)),
+                  "kd_weight": kd_weight, "temperature": temperature}
+            th = kd["teacher"].hidden_states(ids, attention_mask=mask, dtype=dt)[0][:, :-1]
+        parts = _loss_sums(model, h[:, :-1], ids[:, 1:], batch["loss_mask"][:, 1:], dt,
+                           chunk, teacher_h=th, **kd)
+        return parts.total / jnp.maximum(parts.count, 1.0), parts
 
     return loss_fn
 
@@ -196,16 +214,18 @@ def make_steps(loss_fn, tx):
     import jax
     import optax
 
-    def train_step(params, opt_state, batch):
-        (loss, (_, count)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+    def train_step(params, opt_state, batch, teacher_state=None):
+        (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch,
+                                                                          teacher_state)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        return params, opt_state, {"loss": loss, "tokens": count,
-                                   "grad_norm": optax.global_norm(grads)}
+        n = jax.numpy.maximum(parts.count, 1.0)
+        return params, opt_state, {"loss": loss, "ce": parts.ce / n, "kd": parts.kd / n,
+                                   "tokens": parts.count, "grad_norm": optax.global_norm(grads)}
 
-    def eval_step(params, batch):
-        _, (total, count) = loss_fn(params, batch)
-        return total, count
+    def eval_step(params, batch):  # the token NLL, never the teacher
+        parts = loss_fn(params, batch)[1]
+        return parts.ce, parts.count
 
     return jax.jit(train_step, donate_argnums=(0, 1)), jax.jit(eval_step)
 
@@ -322,6 +342,9 @@ def _fingerprint(config, examples: list[sft_data.Example]) -> str:
         for k in head:
             node = node.get(k, {})
         node.pop(last, None)
+    if not cfg.get("teacher_lm"):  # KD off: the fingerprint of a run from before KD
+        cfg.pop("teacher_lm", None)
+        cfg.pop("kd", None)
     h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
     for e in examples:
         h.update(e.ids.tobytes())
@@ -423,6 +446,33 @@ def _check_config(config) -> None:
         value = d[name]
         if value is not None and (not _is_int(value) or value < 1):
             raise ValueError(f"config.data.{name}={value!r}: must be None or >= 1")
+    if config.get("teacher_lm"):
+        kd = config.kd
+        if not 0.0 <= kd.weight <= 1.0 or not kd.temperature > 0.0:
+            raise ValueError(f"config.kd.weight={kd.weight!r} must be in [0, 1] and "
+                             f"config.kd.temperature={kd.temperature!r} > 0")
+
+
+def _load_teacher(spec: str, dtype: str, student_cfg, tok, student: Path):
+    """The frozen teacher (graphdef, state) of `teacher_lm`; its vocabulary must be the
+    student's (sizes, and the tokens where the teacher has a tokenizer)."""
+    from flax import nnx
+
+    from cotdrive_jax.lm.load import load_hf
+    from cotdrive_jax.lm.tokenizer import load_tokenizer
+
+    folder = _model_folder(spec)
+    model, cfg = load_hf(folder, dtype=dtype)
+    try:
+        same = load_tokenizer(folder).get_vocab() == tok.get_vocab()
+    except FileNotFoundError:  # weights without a tokenizer: the sizes are all to check
+        same = True
+    if cfg.vocab_size != student_cfg.vocab_size or not same:
+        raise ValueError(f"config.teacher_lm={spec!r}: the teacher {folder} has a vocabulary "
+                         f"of {cfg.vocab_size} tokens, the student {student} of "
+                         f"{student_cfg.vocab_size}{'' if same else ' (other tokens)'}: KD "
+                         f"needs the same tokenizer")
+    return nnx.split(model)
 
 
 def _batch_names(examples, b: int, *, epoch: int, config) -> str:
@@ -473,7 +523,14 @@ def train(config, workdir: str | os.PathLike) -> dict:
     del model
     tx, schedule = make_optimizer(t, total_steps)
     opt_state = tx.init(params)
-    loss_fn = make_loss_fn(graphdef, rest, dtype=t.dtype, remat=t.remat, chunk=t.loss_chunk)
+    frozen, kd = (), {}
+    if config.get("teacher_lm"):
+        teacher, teacher_state = _load_teacher(config.teacher_lm, t.dtype, cfg, tok, folder)
+        frozen = (teacher_state,)
+        kd = {"teacher": teacher, "kd_weight": config.kd.weight,
+              "temperature": config.kd.temperature}
+    loss_fn = make_loss_fn(graphdef, rest, dtype=t.dtype, remat=t.remat, chunk=t.loss_chunk,
+                           **kd)
     train_step, eval_step = make_steps(loss_fn, tx)
 
     metrics_path = workdir / METRICS
@@ -487,7 +544,8 @@ def train(config, workdir: str | os.PathLike) -> dict:
         metrics_path.unlink()  # metrics of a run that never checkpointed
     metrics = _trim_metrics(metrics_path, step)
     write_json(workdir / "run_config.json", json.loads(config.to_json()))
-    info = {"model": str(folder), "train_examples": len(train_ex), "val_examples": len(val_ex),
+    info = {"model": str(folder), "teacher_lm": config.get("teacher_lm") or None,
+            "train_examples": len(train_ex), "val_examples": len(val_ex),
             "steps_per_epoch": spe, "total_steps": total_steps, "fingerprint": fingerprint}
     log.info("SFT %s", info)
 
@@ -518,7 +576,7 @@ def train(config, workdir: str | os.PathLike) -> dict:
                                           seed=t.seed, pad_id=pad_id, buckets=d.buckets,
                                           answer_only=d.answer_only, sort_window=d.sort_window)
                 t_step = time.perf_counter()
-                params, opt_state, out = train_step(params, opt_state, batch)
+                params, opt_state, out = train_step(params, opt_state, batch, *frozen)
                 out = jax.device_get(out)
                 t_step = time.perf_counter() - t_step  # the first of each bucket compiles
                 rec = {"kind": "train", "step": step + 1, "epoch": (step + 1) / spe,
@@ -526,6 +584,8 @@ def train(config, workdir: str | os.PathLike) -> dict:
                        "grad_norm": float(out["grad_norm"]), "lr": float(schedule(step)),
                        "length": int(batch["input_ids"].shape[1]),
                        "seconds": round(t_step, 3)}
+                if frozen:  # the loss's parts (loss = (1 - w) ce + w kd)
+                    rec |= {"ce": float(out["ce"]), "kd": float(out["kd"])}
                 if not math.isfinite(rec["loss"]):
                     last = ckpts.latest()
                     raise FloatingPointError(
