@@ -250,7 +250,7 @@ class FeatureCache:
 
 
 # ------------------------------------------------------------------------------ datasets
-def _iter_split(path: Path, field: str) -> Iterator[tuple[int, int, str]]:
+def iter_split(path: Path, field: str) -> Iterator[tuple[int, int, str]]:
     """(record number, window index, text) of each record of a dataset split file,
     streaming; errors name the file and record."""
     from cotdrive_jax.text.jsonl import iter_jsonl
@@ -295,7 +295,7 @@ def _assemble_split(cache: FeatureCache, path: Path, field: str, out: Path,
     """OUT = float32 (max index + 1, hidden), row i the vector of the record with index i
     (NaN where none), written into a memory map and renamed into place when complete."""
     rows = records = 0
-    for _, index, _ in _iter_split(path, field):  # pass 1: the table's size
+    for _, index, _ in iter_split(path, field):  # pass 1: the table's size
         rows, records = max(rows, index + 1), records + 1
     first = np.zeros(rows, np.int64)  # record number (1-based) that filled each row
     with atomic_path(out) as tmp:
@@ -309,7 +309,7 @@ def _assemble_split(cache: FeatureCache, path: Path, field: str, out: Path,
                 table[np.asarray(idx, np.int64)] = cache.vectors_of_keys(keys, str(path))
 
         idx, keys = [], []
-        for n, index, text in _iter_split(path, field):  # pass 2: fill, block by block
+        for n, index, text in iter_split(path, field):  # pass 2: fill, block by block
             if first[index]:
                 raise ValueError(f"{path}: record {n}: index {index} already used by record "
                                  f"{int(first[index])}")
@@ -393,7 +393,7 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
                            + (f" shard {k}/{n}" if n > 1 else ""), mininterval=1.0)
             owner = (lambda key: key_shard(key, n) == k) if n > 1 else None
             for path in present.values():
-                cache.add_stream((t for _, _, t in _iter_split(path, field)), owner=owner,
+                cache.add_stream((t for _, _, t in iter_split(path, field)), owner=owner,
                                  bar=bar)
             if bar is not None:
                 bar.close()

@@ -1,0 +1,241 @@
+"""The language ablation on real traffic (NGSIM US-101 as CommonRoad): does F_s help?
+
+    python launch/language_ablation.py --data ../shared/data/ngsim-us101-commonroad \
+        --workdir runs/language_ablation            # ~1.5 h on 2 cores, resumable
+
+Four variants of the paper-size forecaster (`configs/ngsim.py`, `--epochs` epochs), each
+trained with `--seeds` seeds on the same windows and scored on the test split:
+
+    no_language         model.use_language=False (the paper's "no LI" ablation)
+    history_teacher     F_s = MiniLM(annotation of the history-only analytic teacher)
+    map_teacher         F_s = MiniLM(annotation of the map-aware calibrated teacher)
+    map_teacher_fields  F_s = the map-aware annotation's parsed fields as numbers
+                        (text/field_features.py): Maneuver, Risk and Future points
+
+and the linear probe (text/probe.py) of each feature table against the history. Steps,
+each skipped where its output exists (so a killed run picks up where it stopped):
+prepare the windows (WORKDIR/windows), build both teachers' text with MiniLM features
+(WORKDIR/text_map, WORKDIR/text_history), the fields table, the probe
+(WORKDIR/probe.json), then the runs (`launch/sweep.py`'s run_one: train + evaluate in
+WORKDIR/<variant>.seed<k>/). The table (mean and sample standard deviation over seeds of
+RMSE at 1-5 s and AVG, the AVG gain over no_language) is printed, written to
+WORKDIR/ablation.md and, with the probe and every run's metrics, to --json.
+
+A gain counts as "beyond the seed spread" when the difference of the two variants' mean
+AVG exceeds the sum of their standard deviations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import sweep  # noqa: E402  (launch/sweep.py: train + evaluate one run)
+
+VARIANTS = ("no_language", "history_teacher", "map_teacher", "map_teacher_fields")
+TEXTS = {"history_teacher": "text_history", "map_teacher": "text_map",
+         "map_teacher_fields": "text_map"}
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    with log.open("a") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
+    if rc != 0:
+        raise SystemExit(f"{cmd[2]} failed ({rc}); see {log}")
+
+
+def minilm_slug(text_dir: Path) -> str:
+    """The encoder features' folder (the one with features.json; `fields` has none)."""
+    found = sorted(p.parent.name for p in (text_dir / "features").glob("*/features.json"))
+    if len(found) != 1:
+        raise SystemExit(f"{text_dir}/features: expected one encoder's features, found "
+                         f"{found or 'none'}")
+    return found[0]
+
+
+def prepare_data(args) -> tuple[Path, dict[str, Path]]:
+    """(windows, {text folder name: path}) with every feature table in place."""
+    from cotdrive_jax.text.field_features import SLUG, encode_fields
+
+    work = args.workdir
+    windows = args.windows or work / "windows"
+    if not (windows / "meta.json").is_file():
+        if args.data is None:
+            raise SystemExit("--data (the CommonRoad folder) or --windows is needed")
+        print(f"preparing windows from {args.data} -> {windows}", flush=True)
+        _run([sys.executable, "-m", "cotdrive_jax.data.prepare", "--source", "commonroad",
+              "--path", str(args.data), "--task", "highway", "--out", str(windows),
+              "--no-tfds"], work / "prepare.log")
+    texts = {}
+    for name, options in (("text_map", []), ("text_history", ["--option", "map=False"])):
+        out = work / name
+        texts[name] = out
+        if list((out / "features").glob("*/features.json")):
+            continue
+        print(f"annotating and encoding -> {out}", flush=True)
+        limit = ["--limit", str(args.limit)] if args.limit else []
+        _run([sys.executable, "-m", "cotdrive_jax.text.build_dataset", "--windows",
+              str(windows), "--teacher", "analytic", *options, "--out", str(out),
+              "--features", "--workers", str(args.workers), "--no-progress", *limit],
+             work / f"{name}.log")
+    if not (texts["text_map"] / "features" / SLUG / "stats.json").is_file():
+        encode_fields(texts["text_map"])
+    return windows, texts
+
+
+def run_probes(windows: Path, texts: dict[str, Path], out: Path) -> dict:
+    from cotdrive_jax.text.field_features import SLUG
+    from cotdrive_jax.text.probe import probe
+
+    if out.is_file():
+        return json.loads(out.read_text())
+    results = {
+        "history_teacher (MiniLM)": probe(windows, texts["text_history"],
+                                          slug=minilm_slug(texts["text_history"])),
+        "map_teacher (MiniLM)": probe(windows, texts["text_map"],
+                                      slug=minilm_slug(texts["text_map"])),
+        "map_teacher (fields)": probe(windows, texts["text_map"], slug=SLUG),
+    }
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    return results
+
+
+def overrides(variant: str, windows: Path, texts: dict[str, Path], seed: int,
+              epochs: int) -> dict:
+    from cotdrive_jax.text.field_features import SLUG
+
+    o = {"data.windows": str(windows), "seed": seed, "train.epochs": epochs}
+    if variant == "no_language":
+        o.update({"model.use_language": False, "language.source": "none"})
+    else:
+        text = texts[TEXTS[variant]]
+        slug = SLUG if variant == "map_teacher_fields" else minilm_slug(text)
+        o.update({"data.text": str(text), "data.feature_slug": slug})
+    return o
+
+
+def summarise(reports: dict[str, list[dict]], columns: list[tuple[str, str]]) -> dict:
+    """{variant: {key: {"mean", "std", "seeds"}}} and each variant's AVG gain over
+    no_language, from {variant: [evaluate's model metrics per seed]}."""
+    out: dict = {}
+    for variant, runs in reports.items():
+        out[variant] = {}
+        for key, _ in columns:
+            vals = np.array([r[key] for r in runs if r.get(key) is not None], float)
+            out[variant][key] = {
+                "mean": round(float(vals.mean()), 4) if len(vals) else None,
+                "std": round(float(vals.std(ddof=1)), 4) if len(vals) > 1 else 0.0,
+                "seeds": [round(float(v), 4) for v in vals]}
+    base = out.get("no_language", {}).get("rmse_avg")
+    for stats in out.values():
+        avg = stats.get("rmse_avg")
+        if not base or base["mean"] is None or avg is None or avg["mean"] is None:
+            continue
+        gain = (base["mean"] - avg["mean"]) / base["mean"]
+        stats["gain_vs_no_language"] = {
+            "avg_rmse_fraction": round(gain, 4),
+            "beyond_seed_spread": bool(base["mean"] - avg["mean"]
+                                       > base["std"] + avg["std"])}
+    return out
+
+
+def markdown(summary: dict, columns, cv: dict, probes: dict) -> str:
+    from cotdrive_jax.metrics import markdown_table
+    from cotdrive_jax.text.probe import format_probe
+
+    head = ["variant"] + [h for _, h in columns] + ["AVG gain vs none"]
+    rows = [head, ["---"] * len(head)]
+    for variant, stats in summary.items():
+        cells = []
+        for key, _ in columns:
+            s = stats[key]
+            cells.append("-" if s["mean"] is None else f"{s['mean']:.3f} ± {s['std']:.3f}")
+        g = stats.get("gain_vs_no_language")
+        gain = "" if g is None or variant == "no_language" else (
+            f"{100 * g['avg_rmse_fraction']:+.1f}%"
+            + (" (beyond spread)" if g["beyond_seed_spread"] else " (within spread)"))
+        rows.append([variant] + cells + [gain])
+    rows.append(["constant velocity"] + ["-" if cv.get(k) is None else f"{cv[k]:.3f}"
+                                         for k, _ in columns] + [""])
+    probe_md = format_probe(probes)
+    return (markdown_table(rows) + "\n\nLinear probe, test balanced accuracy (chance 1/3):\n\n"
+            + probe_md)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, default=None,
+                   help="CommonRoad folder (e.g. ../shared/data/ngsim-us101-commonroad)")
+    p.add_argument("--windows", type=Path, default=None,
+                   help="already prepared windows (instead of --data)")
+    p.add_argument("--workdir", type=Path, required=True)
+    p.add_argument("--config", default="configs/ngsim.py", help="configs/FILE.py[:arg]")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for every run (repeatable)")
+    p.add_argument("--limit", type=int, default=0, help="windows per split to annotate "
+                   "(0: all; the rest train without language)")
+    p.add_argument("--workers", type=int, default=2, help="teacher / encoder processes")
+    p.add_argument("--json", type=Path, default=REPO / "bench/results/language_ablation.json")
+    args = p.parse_args(argv)
+    args.workdir = args.workdir.resolve()
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    path, colon, arg = args.config.partition(":")
+    spec = str((REPO / path).resolve() if not Path(path).is_absolute() else path) + colon + arg
+    variants = [v for v in args.variants.split(",") if v]
+    if unknown := sorted(set(variants) - set(VARIANTS)):
+        raise SystemExit(f"--variants {unknown}: choose from {VARIANTS}")
+
+    t0 = time.perf_counter()
+    windows, texts = prepare_data(args)
+    probes = run_probes(windows, texts, args.workdir / "probe.json")
+    common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
+    reports: dict[str, list[dict]] = {v: [] for v in variants}
+    runs = []
+    first = None
+    for seed in range(args.seeds):
+        for variant in variants:
+            name = f"{variant}.seed{seed}"
+            o = overrides(variant, windows, texts, seed, args.epochs)
+            res = sweep.run_one(spec, name, o, common, args.workdir, "test", False)
+            print(f"  {name}: {res['status']} ({res['seconds']:.0f} s)", flush=True)
+            runs.append(res)
+            if res["status"] in ("ok", "reused"):
+                rep = json.loads((args.workdir / name / "eval" / "test.json").read_text())
+                reports[variant].append(rep["model"])
+                first = first or rep
+    if first is None:
+        raise SystemExit("no run finished; see the logs in " + str(args.workdir))
+    from cotdrive_jax.metrics import table_columns
+
+    columns = table_columns(first["task"])
+    summary = summarise({v: r for v, r in reports.items() if r}, columns)
+    text = markdown(summary, columns, first["constant_velocity"], probes)
+    print(text)
+    (args.workdir / "ablation.md").write_text(text + "\n")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({
+        "data": str(args.data or windows), "config": args.config, "epochs": args.epochs,
+        "seeds": args.seeds, "set": args.set, "windows": next(iter(probes.values()))["windows"],
+        "constant_velocity": {k: first["constant_velocity"].get(k) for k, _ in columns},
+        "summary": summary, "probe": probes, "runs": runs,
+        "seconds": round(time.perf_counter() - t0, 1)}, indent=1) + "\n")
+    return 0 if all(r["status"] in ("ok", "reused") for r in runs) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
