@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import sys
 import time
@@ -197,10 +196,6 @@ def device_info(smoke: bool) -> dict:
             "versions": {**versions(), **({"grain": "stand-in (not installed)"} if (getattr(
                 sys.modules.get("grain"), "__doc__", None) or "").startswith("stand-in")
                 else {})}}
-
-
-def slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-") or "unknown"
 
 
 # ------------------------------------------------------------------------- the data
