@@ -1,7 +1,7 @@
 """The language ablation on real traffic (NGSIM US-101 as CommonRoad): does F_s help?
 
     python launch/language_ablation.py --data ../shared/data/ngsim-us101-commonroad \
-        --workdir runs/language_ablation            # ~1.5 h on 2 cores, resumable
+        --workdir runs/language_ablation --procs 2    # ~1.5 h on 2 cores, resumable
 
 Four variants of the paper-size forecaster (`configs/ngsim.py`, `--epochs` epochs), each
 trained with `--seeds` seeds on the same windows and scored on the test split:
@@ -28,7 +28,9 @@ AVG exceeds the sum of their standard deviations.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
+import os
 import subprocess
 import sys
 import time
@@ -41,6 +43,10 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sweep  # noqa: E402  (launch/sweep.py: train + evaluate one run)
+
+# --procs > 1: every run's XLA on one thread. Two runs of two threads each on 2 cores
+# stall at every parallel op's barrier (a step took ~40x its quiet time at load 9).
+ONE_THREAD = ("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
 
 VARIANTS = ("no_language", "history_teacher", "map_teacher", "map_teacher_fields")
 TEXTS = {"history_teacher": "text_history", "map_teacher": "text_map",
@@ -183,13 +189,16 @@ def main(argv=None) -> int:
     p.add_argument("--workdir", type=Path, required=True)
     p.add_argument("--config", default="configs/ngsim.py", help="configs/FILE.py[:arg]")
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--epochs", type=int, default=4,
+                   help="epochs per run (4: one cosine cycle of the config's SGDR)")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override for every run (repeatable)")
     p.add_argument("--limit", type=int, default=0, help="windows per split to annotate "
                    "(0: all; the rest train without language)")
     p.add_argument("--workers", type=int, default=2, help="teacher / encoder processes")
+    p.add_argument("--procs", type=int, default=1,
+                   help="runs at a time (each then on one XLA thread)")
     p.add_argument("--json", type=Path, default=REPO / "bench/results/language_ablation.json")
     args = p.parse_args(argv)
     args.workdir = args.workdir.resolve()
@@ -204,20 +213,25 @@ def main(argv=None) -> int:
     windows, texts = prepare_data(args)
     probes = run_probes(windows, texts, args.workdir / "probe.json")
     common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
+    if args.procs > 1:  # each run on one core: no thread pool shared across runs
+        os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                                           *ONE_THREAD]))
+    jobs = [(f"{v}.seed{seed}", overrides(v, windows, texts, seed, args.epochs))
+            for seed in range(args.seeds) for v in variants]
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.procs)) as pool:
+        futures = [pool.submit(sweep.run_one, spec, name, o, common, args.workdir, "test",
+                               False) for name, o in jobs]
+        for fut in concurrent.futures.as_completed(futures):
+            res = fut.result()
+            print(f"  {res['name']}: {res['status']} ({res['seconds']:.0f} s)", flush=True)
+    runs = [f.result() for f in futures]
     reports: dict[str, list[dict]] = {v: [] for v in variants}
-    runs = []
     first = None
-    for seed in range(args.seeds):
-        for variant in variants:
-            name = f"{variant}.seed{seed}"
-            o = overrides(variant, windows, texts, seed, args.epochs)
-            res = sweep.run_one(spec, name, o, common, args.workdir, "test", False)
-            print(f"  {name}: {res['status']} ({res['seconds']:.0f} s)", flush=True)
-            runs.append(res)
-            if res["status"] in ("ok", "reused"):
-                rep = json.loads((args.workdir / name / "eval" / "test.json").read_text())
-                reports[variant].append(rep["model"])
-                first = first or rep
+    for (name, _), res in zip(jobs, runs, strict=True):
+        if res["status"] in ("ok", "reused"):
+            rep = json.loads((args.workdir / name / "eval" / "test.json").read_text())
+            reports[name.split(".")[0]].append(rep["model"])
+            first = first or rep
     if first is None:
         raise SystemExit("no run finished; see the logs in " + str(args.workdir))
     from cotdrive_jax.metrics import table_columns
