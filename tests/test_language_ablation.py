@@ -106,6 +106,7 @@ def test_probe_finds_what_the_features_carry(tmp_path):
         np.save(text / "features" / "onehot" / f"{split}.npy", table.astype(np.float32))
     res = P.probe(windows, text)
     assert res["windows"] == {"train": 299, "test": 199}
+    assert 0 < res["mean_pairwise_cosine"] < 1
     assert res["lat"]["F_s"]["balanced_accuracy"] > 0.95
     assert res["lat"]["both"]["balanced_accuracy"] > 0.9
     assert res["lat"]["history"]["balanced_accuracy"] < 0.6
@@ -183,3 +184,11 @@ def test_launcher_end_to_end_and_resumes(annotated, tmp_path):
     assert "| map_teacher_fields" in (work / "ablation.md").read_text()
     assert la.main(argv) == 0  # everything reused
     assert {r["status"] for r in json.loads(out.read_text())["runs"]} == {"reused"}
+
+
+def test_mean_pairwise_cosine_is_the_mean_over_distinct_pairs():
+    x = np.random.default_rng(3).normal(size=(40, 5))
+    u = x / np.linalg.norm(x, axis=1, keepdims=True)
+    want = ((u @ u.T).sum() - 40) / (40 * 39)
+    assert P.mean_pairwise_cosine(x) == pytest.approx(want, abs=1e-4)
+    assert P.mean_pairwise_cosine(np.ones((10, 3)) + 1e-9) == pytest.approx(1.0)

@@ -76,6 +76,19 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, k: int, *, l2: float = 1e-3,
     return res.x[:d * k].reshape(d, k), res.x[d * k:]
 
 
+def mean_pairwise_cosine(x: np.ndarray, limit: int = 2000) -> float:
+    """Mean cosine similarity over distinct pairs of (up to `limit`, spread) rows: near 1,
+    the vectors barely tell the windows apart (templated text through a sentence encoder)."""
+    x = np.asarray(x, np.float64)[np.unique(np.linspace(0, len(x) - 1, min(limit, len(x)))
+                                            .round().astype(np.int64))]
+    x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    n = len(x)
+    if n < 2:
+        return float("nan")
+    total = (x.sum(0) ** 2).sum() - n  # sum over i != j of cos(x_i, x_j)
+    return round(float(total / (n * (n - 1))), 4)
+
+
 def _standardise(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
     mean, std = train.mean(0), np.maximum(train.std(0), 1e-6)
     return [(a - mean) / std for a in (train, *others)]
@@ -102,6 +115,8 @@ def probe(windows: str | Path, text: str | Path | None, *, slug: str | None = No
         inputs["F_s"] = {s: feats[s][keep[s]] for s in data}
         inputs["both"] = {s: np.concatenate([x_hist[s], feats[s]], 1)[keep[s]] for s in data}
     out: dict = {"windows": {s: int(keep[s].sum()) for s in data}, "l2": l2}
+    if text is not None:
+        out["mean_pairwise_cosine"] = mean_pairwise_cosine(inputs["F_s"]["test"])
     for label, classes in LABELS.items():
         y = {s: np.asarray(data[s][label])[keep[s]].astype(np.int64) for s in data}
         out[label] = {}
