@@ -44,6 +44,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sweep  # noqa: E402  (launch/sweep.py: train + evaluate one run)
 
+from cotdrive_jax.data import store  # noqa: E402
+from cotdrive_jax.metrics import markdown_table, table_columns  # noqa: E402
+from cotdrive_jax.text.field_features import SLUG, encode_fields  # noqa: E402
+from cotdrive_jax.text.probe import format_probe, probe  # noqa: E402
+
 # --procs > 1: every run's XLA on one thread. Two runs of two threads each on 2 cores
 # stall at every parallel op's barrier (a step took ~40x its quiet time at load 9).
 ONE_THREAD = ("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
@@ -71,10 +76,8 @@ def minilm_slug(text_dir: Path) -> str:
     return found[0]
 
 
-def prepare_data(args) -> tuple[Path, dict[str, Path]]:
-    """(windows, {text folder name: path}) with every feature table in place."""
-    from cotdrive_jax.text.field_features import SLUG, encode_fields
-
+def prepare_data(args, variants: list[str]) -> tuple[Path, dict[str, Path]]:
+    """(windows, {text folder name: path}) with the feature tables `variants` need."""
     work = args.workdir
     windows = args.windows or work / "windows"
     if not (windows / "meta.json").is_file():
@@ -84,8 +87,11 @@ def prepare_data(args) -> tuple[Path, dict[str, Path]]:
         _run([sys.executable, "-m", "cotdrive_jax.data.prepare", "--source", "commonroad",
               "--path", str(args.data), "--task", "highway", "--out", str(windows),
               "--no-tfds"], work / "prepare.log")
+    needed = {TEXTS[v] for v in variants if v in TEXTS}
     texts = {}
     for name, options in (("text_map", []), ("text_history", ["--option", "map=False"])):
+        if name not in needed:
+            continue
         out = work / name
         texts[name] = out
         if list((out / "features").glob("*/features.json")):
@@ -96,32 +102,31 @@ def prepare_data(args) -> tuple[Path, dict[str, Path]]:
               str(windows), "--teacher", "analytic", *options, "--out", str(out),
               "--features", "--workers", str(args.workers), "--no-progress", *limit],
              work / f"{name}.log")
-    if not (texts["text_map"] / "features" / SLUG / "stats.json").is_file():
+    if "map_teacher_fields" in variants and not (
+            texts["text_map"] / "features" / SLUG / "stats.json").is_file():
         encode_fields(texts["text_map"])
     return windows, texts
 
 
-def run_probes(windows: Path, texts: dict[str, Path], out: Path) -> dict:
-    from cotdrive_jax.text.field_features import SLUG
-    from cotdrive_jax.text.probe import probe
+PROBES = {"history_teacher (MiniLM)": ("history_teacher", "text_history", None),
+          "map_teacher (MiniLM)": ("map_teacher", "text_map", None),
+          "map_teacher (fields)": ("map_teacher_fields", "text_map", SLUG)}
 
-    if out.is_file():
-        return json.loads(out.read_text())
-    results = {
-        "history_teacher (MiniLM)": probe(windows, texts["text_history"],
-                                          slug=minilm_slug(texts["text_history"])),
-        "map_teacher (MiniLM)": probe(windows, texts["text_map"],
-                                      slug=minilm_slug(texts["text_map"])),
-        "map_teacher (fields)": probe(windows, texts["text_map"], slug=SLUG),
-    }
-    out.write_text(json.dumps(results, indent=1) + "\n")
-    return results
+
+def run_probes(windows: Path, texts: dict[str, Path], variants: list[str], out: Path
+               ) -> dict:
+    """The probe of each variant's feature table (cached per table in `out`)."""
+    results = json.loads(out.read_text()) if out.is_file() else {}
+    for name, (variant, text, slug) in PROBES.items():
+        if variant not in variants or name in results:
+            continue
+        results[name] = probe(windows, texts[text], slug=slug or minilm_slug(texts[text]))
+        out.write_text(json.dumps(results, indent=1) + "\n")
+    return {k: results[k] for k in PROBES if k in results}
 
 
 def overrides(variant: str, windows: Path, texts: dict[str, Path], seed: int,
               epochs: int) -> dict:
-    from cotdrive_jax.text.field_features import SLUG
-
     o = {"data.windows": str(windows), "seed": seed, "train.epochs": epochs}
     if variant == "no_language":
         o.update({"model.use_language": False, "language.source": "none"})
@@ -158,9 +163,6 @@ def summarise(reports: dict[str, list[dict]], columns: list[tuple[str, str]]) ->
 
 
 def markdown(summary: dict, columns, cv: dict, probes: dict) -> str:
-    from cotdrive_jax.metrics import markdown_table
-    from cotdrive_jax.text.probe import format_probe
-
     head = ["variant"] + [h for _, h in columns] + ["AVG gain vs none"]
     rows = [head, ["---"] * len(head)]
     for variant, stats in summary.items():
@@ -210,8 +212,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"--variants {unknown}: choose from {VARIANTS}")
 
     t0 = time.perf_counter()
-    windows, texts = prepare_data(args)
-    probes = run_probes(windows, texts, args.workdir / "probe.json")
+    windows, texts = prepare_data(args, variants)
+    probes = run_probes(windows, texts, variants, args.workdir / "probe.json")
     common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
     if args.procs > 1:  # each run on one core: no thread pool shared across runs
         os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
@@ -234,8 +236,6 @@ def main(argv=None) -> int:
             first = first or rep
     if first is None:
         raise SystemExit("no run finished; see the logs in " + str(args.workdir))
-    from cotdrive_jax.metrics import table_columns
-
     columns = table_columns(first["task"])
     summary = summarise({v: r for v, r in reports.items() if r}, columns)
     text = markdown(summary, columns, first["constant_velocity"], probes)
@@ -244,7 +244,8 @@ def main(argv=None) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({
         "data": str(args.data or windows), "config": args.config, "epochs": args.epochs,
-        "seeds": args.seeds, "set": args.set, "windows": next(iter(probes.values()))["windows"],
+        "seeds": args.seeds, "set": args.set,
+        "windows": {s: len(store.load_split(windows, s)["lat"]) for s in ("train", "test")},
         "constant_velocity": {k: first["constant_velocity"].get(k) for k, _ in columns},
         "summary": summary, "probe": probes, "runs": runs,
         "seconds": round(time.perf_counter() - t0, 1)}, indent=1) + "\n")

@@ -162,12 +162,11 @@ def test_launcher_end_to_end_and_resumes(annotated, tmp_path):
     la = _launcher()
     windows, src = annotated
     work = tmp_path / "work"
-    for name in ("text_map", "text_history"):
-        dst = work / name
-        dst.mkdir(parents=True)
-        for split in ("train", "val", "test"):
-            (dst / f"{split}.jsonl").write_bytes((src / f"{split}.jsonl").read_bytes())
-        F.encode_dataset(dst, encoder=FakeEncoder(), progress=False)
+    dst = work / "text_map"  # the only text the fields variant needs: none is built
+    dst.mkdir(parents=True)
+    for split in ("train", "val", "test"):
+        (dst / f"{split}.jsonl").write_bytes((src / f"{split}.jsonl").read_bytes())
+    F.encode_dataset(dst, encoder=FakeEncoder(), progress=False)
     out = tmp_path / "ablation.json"
     argv = ["--windows", str(windows), "--workdir", str(work), "--config",
             "configs/ngsim.py:tiny", "--seeds", "1", "--epochs", "1",
@@ -177,8 +176,8 @@ def test_launcher_end_to_end_and_resumes(annotated, tmp_path):
     res = json.loads(out.read_text())
     assert set(res["summary"]) == {"map_teacher_fields"}
     assert res["summary"]["map_teacher_fields"]["rmse_avg"]["mean"] > 0
-    assert set(res["probe"]) == {"history_teacher (MiniLM)", "map_teacher (MiniLM)",
-                                 "map_teacher (fields)"}
+    assert set(res["probe"]) == {"map_teacher (fields)"}  # the variants' tables only
+    assert not (work / "text_history").exists()
     cfg = json.loads((work / "map_teacher_fields.seed0" / "config.json").read_text())
     assert cfg["data"]["feature_slug"] == FF.SLUG and cfg["model"]["text_dim"] == 19
     assert "| map_teacher_fields" in (work / "ablation.md").read_text()
