@@ -39,7 +39,11 @@ REPO = HERE.parent
 NOTEBOOKS = ("explore_windows", "chain_of_thought", "train_and_forecast",
              "ensembles_and_uncertainty", "export_and_speed", "distillation")
 TIMES = HERE / "run_times.json"
-CELL_TIMEOUT_S = 600
+CELL_TIMEOUT_S = 1200  # generous: a shared, loaded machine stretches the sweep cell to minutes
+# Run in each kernel before the first cell: tqdm.auto (bert-score imports it) warns on
+# every import that ipywidgets is absent; the notebooks show no bars anyway.
+KERNEL_SETUP = ("import warnings; warnings.filterwarnings('ignore', "
+                "message='IProgress not found')")
 # Absolute paths of a machine that must not reach a committed output.
 FORBIDDEN = ("/tmp/", "/work/", "/home/", "/root/", "/Users/", "/private/var/", "/var/folders/")
 SECRET_NAME = re.compile(r"KEY|TOKEN|SECRET|PASSWORD|PASSWD|CREDENTIAL", re.I)
@@ -179,7 +183,8 @@ def execute(name: str, scratch: Path):
     os.environ.clear()
     os.environ.update(_kernel_env(work))  # the kernel inherits this process's environment
     client = NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
-                            resources={"metadata": {"path": str(HERE)}}, record_timing=False)
+                            resources={"metadata": {"path": str(HERE)}}, record_timing=False,
+                            extra_arguments=[f"--IPKernelApp.exec_lines={KERNEL_SETUP}"])
     t0 = time.perf_counter()
     error = None
     try:
