@@ -21,8 +21,8 @@ WORKDIR/<variant>.seed<k>/). The table (mean and sample standard deviation over 
 RMSE at 1-5 s and AVG, the AVG gain over no_language) is printed, written to
 WORKDIR/ablation.md and, with the probe and every run's metrics, to --json.
 
-A gain counts as "beyond the seed spread" when the difference of the two variants' mean
-AVG exceeds the sum of their standard deviations.
+A difference counts as "beyond the seed spread" when the difference of the two variants'
+mean AVG exceeds the sum of their standard deviations (both need 2 seeds or more).
 """
 
 from __future__ import annotations
@@ -154,16 +154,17 @@ def summarise(reports: dict[str, list[dict]], columns: list[tuple[str, str]]) ->
         avg = stats.get("rmse_avg")
         if not base or base["mean"] is None or avg is None or avg["mean"] is None:
             continue
-        gain = (base["mean"] - avg["mean"]) / base["mean"]
+        diff = base["mean"] - avg["mean"]
+        spread = len(base["seeds"]) > 1 and len(avg["seeds"]) > 1  # else no spread known
         stats["gain_vs_no_language"] = {
-            "avg_rmse_fraction": round(gain, 4),
-            "beyond_seed_spread": bool(base["mean"] - avg["mean"]
-                                       > base["std"] + avg["std"])}
+            "avg_rmse_fraction": round(diff / base["mean"], 4),
+            "beyond_seed_spread": (bool(abs(diff) > base["std"] + avg["std"]) if spread
+                                   else None)}
     return out
 
 
 def markdown(summary: dict, columns, cv: dict, probes: dict) -> str:
-    head = ["variant"] + [h for _, h in columns] + ["AVG gain vs none"]
+    head = ["variant", "seeds"] + [h for _, h in columns] + ["AVG gain vs none"]
     rows = [head, ["---"] * len(head)]
     for variant, stats in summary.items():
         cells = []
@@ -171,15 +172,31 @@ def markdown(summary: dict, columns, cv: dict, probes: dict) -> str:
             s = stats[key]
             cells.append("-" if s["mean"] is None else f"{s['mean']:.3f} ± {s['std']:.3f}")
         g = stats.get("gain_vs_no_language")
+        beyond = g and {True: " (beyond spread)", False: " (within spread)",
+                        None: " (no spread: 1 seed)"}[g["beyond_seed_spread"]]
         gain = "" if g is None or variant == "no_language" else (
-            f"{100 * g['avg_rmse_fraction']:+.1f}%"
-            + (" (beyond spread)" if g["beyond_seed_spread"] else " (within spread)"))
-        rows.append([variant] + cells + [gain])
-    rows.append(["constant velocity"] + ["-" if cv.get(k) is None else f"{cv[k]:.3f}"
+            f"{100 * g['avg_rmse_fraction']:+.1f}%{beyond}")
+        rows.append([variant, str(len(stats["rmse_avg"]["seeds"]))] + cells + [gain])
+    rows.append(["constant velocity", ""] + ["-" if cv.get(k) is None else f"{cv[k]:.3f}"
                                          for k, _ in columns] + [""])
     probe_md = format_probe(probes)
     return (markdown_table(rows) + "\n\nLinear probe, test balanced accuracy (chance 1/3):\n\n"
             + probe_md)
+
+
+def run_all(jobs: list[tuple[str, dict]], spec: str, args) -> list[dict]:
+    """Train and evaluate every (name, overrides), `args.procs` at a time."""
+    common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
+    if args.procs > 1:  # each run on one core: no thread pool shared across runs
+        os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                                           *ONE_THREAD]))
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.procs)) as pool:
+        futures = [pool.submit(sweep.run_one, spec, name, o, common, args.workdir, "test",
+                               False) for name, o in jobs]
+        for fut in concurrent.futures.as_completed(futures):
+            res = fut.result()
+            print(f"  {res['name']}: {res['status']} ({res['seconds']:.0f} s)", flush=True)
+    return [f.result() for f in futures]
 
 
 def main(argv=None) -> int:
@@ -202,6 +219,8 @@ def main(argv=None) -> int:
     p.add_argument("--procs", type=int, default=1,
                    help="runs at a time (each then on one XLA thread)")
     p.add_argument("--json", type=Path, default=REPO / "bench/results/language_ablation.json")
+    p.add_argument("--report-only", action="store_true",
+                   help="tabulate the runs finished so far; build, train and probe nothing")
     args = p.parse_args(argv)
     args.workdir = args.workdir.resolve()
     args.workdir.mkdir(parents=True, exist_ok=True)
@@ -212,21 +231,21 @@ def main(argv=None) -> int:
         raise SystemExit(f"--variants {unknown}: choose from {VARIANTS}")
 
     t0 = time.perf_counter()
-    windows, texts = prepare_data(args, variants)
-    probes = run_probes(windows, texts, variants, args.workdir / "probe.json")
-    common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
-    if args.procs > 1:  # each run on one core: no thread pool shared across runs
-        os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
-                                                           *ONE_THREAD]))
-    jobs = [(f"{v}.seed{seed}", overrides(v, windows, texts, seed, args.epochs))
-            for seed in range(args.seeds) for v in variants]
-    with concurrent.futures.ThreadPoolExecutor(max(1, args.procs)) as pool:
-        futures = [pool.submit(sweep.run_one, spec, name, o, common, args.workdir, "test",
-                               False) for name, o in jobs]
-        for fut in concurrent.futures.as_completed(futures):
-            res = fut.result()
-            print(f"  {res['name']}: {res['status']} ({res['seconds']:.0f} s)", flush=True)
-    runs = [f.result() for f in futures]
+    if args.report_only:  # what has finished so far: nothing is built, trained or probed
+        windows = args.windows or args.workdir / "windows"
+        texts = {n: args.workdir / n for n in ("text_map", "text_history")}
+        cached = args.workdir / "probe.json"
+        probes = json.loads(cached.read_text()) if cached.is_file() else {}
+        names = [f"{v}.seed{seed}" for seed in range(args.seeds) for v in variants]
+        jobs = [(n, {}) for n in names]
+        runs = [{"name": n, "status": "reused" if (args.workdir / n / "eval" / "test.json")
+                 .is_file() else "not finished"} for n in names]
+    else:
+        windows, texts = prepare_data(args, variants)
+        probes = run_probes(windows, texts, variants, args.workdir / "probe.json")
+        jobs = [(f"{v}.seed{seed}", overrides(v, windows, texts, seed, args.epochs))
+                for seed in range(args.seeds) for v in variants]
+        runs = run_all(jobs, spec, args)
     reports: dict[str, list[dict]] = {v: [] for v in variants}
     first = None
     for (name, _), res in zip(jobs, runs, strict=True):
@@ -247,6 +266,7 @@ def main(argv=None) -> int:
         "seeds": args.seeds, "set": args.set,
         "windows": {s: len(store.load_split(windows, s)["lat"]) for s in ("train", "test")},
         "constant_velocity": {k: first["constant_velocity"].get(k) for k, _ in columns},
+        "complete": all(r["status"] in ("ok", "reused") for r in runs),
         "summary": summary, "probe": probes, "runs": runs,
         "seconds": round(time.perf_counter() - t0, 1)}, indent=1) + "\n")
     return 0 if all(r["status"] in ("ok", "reused") for r in runs) else 1

@@ -131,7 +131,11 @@ def test_summary_means_spreads_and_gain():
     gain = s["map_teacher"]["gain_vs_no_language"]
     assert gain["avg_rmse_fraction"] == pytest.approx((2.1 - 1.65) / 2.1, abs=1e-4)
     assert gain["beyond_seed_spread"]
-    assert not s["history_teacher"]["gain_vs_no_language"]["beyond_seed_spread"]
+    assert s["history_teacher"]["gain_vs_no_language"]["beyond_seed_spread"] is False
+    one = la.summarise({"no_language": reports["no_language"][:1],
+                        "map_teacher": reports["map_teacher"][:1]}, cols)
+    assert one["map_teacher"]["gain_vs_no_language"]["beyond_seed_spread"] is None
+    assert "(no spread: 1 seed)" in la.markdown(one, cols, {}, {})
     text = la.markdown(s, cols, {"rmse_1s": 1.5, "rmse_avg": 3.0}, {})
     assert "(beyond spread)" in text and "(within spread)" in text
     assert "constant velocity" in text
