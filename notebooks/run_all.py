@@ -27,6 +27,7 @@ import json
 import os
 import platform
 import re
+import resource
 import shutil
 import sys
 import tempfile
@@ -170,8 +171,15 @@ def _kernel_env(scratch: Path) -> dict[str, str]:
     return env
 
 
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's finished children (the kernel, and what it ran)."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def execute(name: str, scratch: Path):
-    """Run notebook `name` in a fresh kernel; (notebook with outputs, seconds, error)."""
+    """Run notebook `name` in a fresh kernel; (notebook with outputs, wall seconds, CPU
+    seconds of the kernel and its subprocesses, error)."""
     import nbformat
     from nbclient import NotebookClient
     from nbclient.exceptions import CellExecutionError
@@ -185,7 +193,7 @@ def execute(name: str, scratch: Path):
     client = NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                             resources={"metadata": {"path": str(HERE)}}, record_timing=False,
                             extra_arguments=[f"--IPKernelApp.exec_lines={KERNEL_SETUP}"])
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _children_cpu_s()
     error = None
     try:
         client.execute()
@@ -195,18 +203,25 @@ def execute(name: str, scratch: Path):
         os.environ.clear()
         os.environ.update(saved)
     seconds = time.perf_counter() - t0
+    cpu = _children_cpu_s() - cpu0  # the kernel is reaped at the end of execute()
     clean(nb, work)
     if error is not None:
         error = _scrub(error, _replacements(work))
-    return nb, seconds, error
+    return nb, seconds, cpu, error
 
 
-def write_times(times: dict[str, float]) -> None:
+def write_times(times: dict[str, float], cpu: dict[str, float]) -> None:
+    """Wall seconds per notebook, and the CPU seconds of its kernel and subprocesses
+    (on a machine shared with other jobs the wall time stretches, the CPU time far less)."""
     old = json.loads(TIMES.read_text()) if TIMES.exists() else {}
     seconds = {**old.get("seconds", {}), **{k: round(v, 1) for k, v in times.items()}}
     seconds = {k: seconds[k] for k in NOTEBOOKS if k in seconds}
+    cpu_s = {**old.get("cpu_seconds", {}), **{k: round(v, 1) for k, v in cpu.items()}}
+    cpu_s = {k: cpu_s[k] for k in NOTEBOOKS if k in cpu_s}
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     TIMES.write_text(json.dumps({
         "seconds": seconds, "total_s": round(sum(seconds.values()), 1),
+        "cpu_seconds": cpu_s, "load_average_at_end": load,
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                     "python": platform.python_version()},
@@ -238,11 +253,11 @@ def main(argv=None) -> int:
     import nbformat
 
     scratch = Path(tempfile.mkdtemp(prefix="cotdrive-notebooks-"))
-    times, failed = {}, []
+    times, cpu, failed = {}, {}, []
     try:
         for name in names:
             print(f"{name}: running ...", flush=True)
-            nb, seconds, error = execute(name, scratch)
+            nb, seconds, cpu[name], error = execute(name, scratch)
             times[name] = seconds
             bad = problems(nb, name) if error is None else [f"{name}: {error}"]
             if bad:
@@ -250,15 +265,17 @@ def main(argv=None) -> int:
                 print("\n".join(bad), file=sys.stderr, flush=True)
             elif not args.check:
                 nbformat.write(nb, notebook_path(name))
-            print(f"{name}: {'FAILED' if name in failed else 'ok'} in {seconds:.0f} s",
-                  flush=True)
+            print(f"{name}: {'FAILED' if name in failed else 'ok'} in {seconds:.0f} s "
+                  f"({cpu[name]:.0f} CPU s)", flush=True)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     width = max(len(n) for n in times)
-    print("\n".join(f"  {n:<{width}}  {s:6.1f} s" for n, s in times.items()))
-    print(f"  {'total':<{width}}  {sum(times.values()):6.1f} s")
+    print("\n".join(f"  {n:<{width}}  {s:6.1f} s  {cpu[n]:6.1f} CPU s"
+                    for n, s in times.items()))
+    print(f"  {'total':<{width}}  {sum(times.values()):6.1f} s  {sum(cpu.values()):6.1f} CPU s")
     if not args.check and times:
-        write_times({n: s for n, s in times.items() if n not in failed})
+        write_times({n: s for n, s in times.items() if n not in failed},
+                    {n: s for n, s in cpu.items() if n not in failed})
         print(f"-> {TIMES.relative_to(REPO)}")
     print(f"{len(times) - len(failed)} passed, {len(failed)} failed")
     return 1 if failed else 0
