@@ -37,6 +37,9 @@ from tests.window_fixtures import small_task, write_prepared
 
 REPO = Path(__file__).resolve().parents[1]
 N_WINDOWS = 2  # test-split windows annotated (~15-20 s each on 2 CPU cores: a 2,000-token prompt)
+# A hang guard, not a timing: the first record took ~20 s on 2 idle cores and passed 120 s
+# at load ~14 (two test workers beside four trainings).
+FIRST_RECORD_S = 360
 SERVER_START_S = 90
 MAX_TOKENS = 200  # the grammar bounds an annotation to well under this
 
@@ -145,8 +148,8 @@ def test_real_llm_annotates_is_killed_and_resumes(llm_server, tmp_path):
                 pytest.fail(f"the build ended (exit {run1.returncode}) before its first "
                             f"record:\n{(tmp_path / 'run1.log').read_text()[-3000:]}\n"
                             f"server:\n{server_log.read_text(errors='replace')[-2000:]}")
-            if time.perf_counter() - t0 > 120:
-                pytest.fail("no record within 120 s")
+            if time.perf_counter() - t0 > FIRST_RECORD_S:
+                pytest.fail(f"no record within {FIRST_RECORD_S} s")
             time.sleep(0.05)
         os.killpg(run1.pid, signal.SIGKILL)
     finally:
