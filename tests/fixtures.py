@@ -6,6 +6,7 @@ layout and units, so the readers are tested against the formats as published.
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 from pathlib import Path
 
@@ -351,3 +352,11 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+def load_script(path: str | Path, name: str):
+    """A script that is not in a package (launch/*.py, notebooks/run_all.py) as a module."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -18,17 +17,14 @@ from cotdrive_jax.text import probe as P
 from cotdrive_jax.text.build_dataset import build_text_dataset
 from cotdrive_jax.text.dialogue import annotation_maneuver, annotation_risk
 from tests.fake_encoder import FakeEncoder
+from tests.fixtures import load_script
 from tests.window_fixtures import small_task, write_prepared
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _launcher():
-    spec = importlib.util.spec_from_file_location("language_ablation",
-                                                  REPO / "launch" / "language_ablation.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(REPO / "launch" / "language_ablation.py", "language_ablation")
 
 
 @pytest.fixture(scope="module")

@@ -3,25 +3,18 @@ paths. Nothing is executed here (CI runs `python notebooks/run_all.py --check`).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from tests.fixtures import load_script
+
 REPO = Path(__file__).resolve().parents[1]
 nbformat = pytest.importorskip("nbformat")
 
 
-def _runner():
-    spec = importlib.util.spec_from_file_location("notebooks_run_all",
-                                                  REPO / "notebooks" / "run_all.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-run_all = _runner()
+run_all = load_script(REPO / "notebooks" / "run_all.py", "notebooks_run_all")
 
 
 @pytest.mark.parametrize("name", run_all.NOTEBOOKS)
