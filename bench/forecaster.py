@@ -203,11 +203,11 @@ def jax_worker(work: Path, out: Path) -> None:
     out.write_text(json.dumps(res))
 
 
-def jax_dtype(cfg, job, batches, work: Path) -> dict:
-    """The JAX measurements at one compute dtype (see the module docstring)."""
+def jax_train_setup(cfg, job: dict, batches: dict):
+    """(graphdef, params, state, jitted train step, train batches, mesh) of a bench job on
+    one device: the train step of train.py with the job's optimiser settings."""
     import jax
     import ml_collections
-    from flax import nnx
 
     from cotdrive_jax import sharding, train
 
@@ -215,16 +215,49 @@ def jax_dtype(cfg, job, batches, work: Path) -> dict:
     tcfg = ml_collections.ConfigDict({k: t[k] for k in ("lr", "lr_min", "restart_epochs",
                                                         "clip_norm", "b1", "b2")})
     mesh = sharding.data_mesh(jax.devices()[:1])
-    rss0 = rss_mib()
-    reset_peak_rss()
     graphdef, params, rest = train.split_model(train.build_model(cfg, 0))
-    if not (work / "params.npz").exists():  # the torch workers' weights
-        np.savez(work / "params.npz", **flat_params(params))
     tx, _ = train.make_optimizer(tcfg, t["steps_per_epoch"])
     state = jax.device_put(train.init_state(params, rest, tx), sharding.replicated(mesh))
     step = train.jit_train_step(train.make_train_step(graphdef, tx, alpha=t["alpha"],
                                                       num_lon=cfg.num_lon), mesh)
     tb = [sharding.shard_batch(b, mesh) for b in batches["train"]]
+    return graphdef, params, state, step, tb, mesh
+
+
+def time_train_steps(step, state, batches: list, rng, repeats: int):
+    """(state, first loss, seconds, times): one step for its loss, a warm-up pass, then
+    `repeats` timed passes over `batches` (`timed`), each step waited for (DESIGN.md 9:
+    as train.py does)."""
+    import jax
+
+    state, m = step(state, batches[0], rng)
+    first_loss = float(m["loss"])
+    for b in batches[1:]:  # warm-up pass
+        state, m = step(state, b, rng)
+        jax.block_until_ready(m)
+
+    def run_train():
+        nonlocal state
+        for b in batches:
+            state, m = step(state, b, rng)
+            jax.block_until_ready(m)
+
+    seconds, times = timed(run_train, repeats)
+    return state, first_loss, seconds, times
+
+
+def jax_dtype(cfg, job, batches, work: Path) -> dict:
+    """The JAX measurements at one compute dtype (see the module docstring)."""
+    import jax
+    from flax import nnx
+
+    from cotdrive_jax import sharding
+
+    rss0 = rss_mib()
+    reset_peak_rss()
+    graphdef, params, state, step, tb, mesh = jax_train_setup(cfg, job, batches)
+    if not (work / "params.npz").exists():  # the torch workers' weights
+        np.savez(work / "params.npz", **flat_params(params))
     rng = jax.random.key(0)
     c0 = time.perf_counter()
     compiled = step.lower(state, tb[0], rng).compile()
@@ -232,19 +265,8 @@ def jax_dtype(cfg, job, batches, work: Path) -> dict:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     mem = compiled.memory_analysis()
-    state, m = step(state, tb[0], rng)
-    first_loss = float(m["loss"])
-    for b in tb[1:]:  # warm-up pass
-        state, m = step(state, b, rng)
-        jax.block_until_ready(m)
-
-    def run_train():
-        nonlocal state
-        for b in tb:
-            state, m = step(state, b, rng)
-            jax.block_until_ready(m)  # DESIGN.md 9: each step waited for, as train.py
-
-    train_s, train_times = timed(run_train, job["repeats"])
+    state, first_loss, train_s, train_times = time_train_steps(step, state, tb, rng,
+                                                               job["repeats"])
     train_peak = peak_rss_mib() - rss0
 
     @jax.jit

@@ -276,38 +276,17 @@ def forecaster_dtype(fb, cfg, job: dict, batches: dict) -> dict:
     """bench/forecaster.jax_dtype's training and inference timings, without its CPU
     profiles and RSS readings (the jax.profiler trace format differs on GPU)."""
     import jax
-    import ml_collections
     from flax import nnx
 
-    from cotdrive_jax import sharding, train
+    from cotdrive_jax import sharding
 
-    t = job["train"]
-    tcfg = ml_collections.ConfigDict({k: t[k] for k in ("lr", "lr_min", "restart_epochs",
-                                                        "clip_norm", "b1", "b2")})
-    mesh = sharding.data_mesh(jax.devices()[:1])
-    graphdef, params, rest = train.split_model(train.build_model(cfg, 0))
-    tx, _ = train.make_optimizer(tcfg, t["steps_per_epoch"])
-    state = jax.device_put(train.init_state(params, rest, tx), sharding.replicated(mesh))
-    step = train.jit_train_step(train.make_train_step(graphdef, tx, alpha=t["alpha"],
-                                                      num_lon=cfg.num_lon), mesh)
-    tb = [sharding.shard_batch(b, mesh) for b in batches["train"]]
+    graphdef, _, state, step, tb, mesh = fb.jax_train_setup(cfg, job, batches)
     rng = jax.random.key(0)
     c0 = time.perf_counter()
     compiled = step.lower(state, tb[0], rng).compile()
     compile_train = time.perf_counter() - c0
-    state, m = compiled(state, tb[0], rng)
-    first_loss = float(m["loss"])
-    for b in tb[1:]:  # warm-up pass
-        state, m = compiled(state, b, rng)
-        jax.block_until_ready(m)
-
-    def run_train():
-        nonlocal state
-        for b in tb:
-            state, m = compiled(state, b, rng)
-            jax.block_until_ready(m)  # each step waited for, as train.py and the CPU bench
-
-    train_s, train_times = fb.timed(run_train, job["repeats"])
+    state, first_loss, train_s, train_times = fb.time_train_steps(compiled, state, tb, rng,
+                                                                  job["repeats"])
 
     @jax.jit
     def forward(p, r, batch):
