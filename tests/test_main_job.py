@@ -157,6 +157,34 @@ def test_student_stages(workdir):
     assert "student annotations" in report["table"]
 
 
+# The tiny main job's numbers for ARGS, recorded before issue 19 reshaped the package (commit
+# e0e4ff5). Refactors must not change behaviour: the same seed gives the same windows, the
+# same training batches and so the same metrics. The tolerance (1e-3 relative) absorbs
+# float-summation order across CPUs (AVX2 vs AVX-512 kernels); a changed seed, batch order,
+# loss or label moves these numbers by percents.
+PINNED_COUNTS = {"train": 2193, "val": 3660, "test": 2551}
+PINNED_TEST = {"rmse_1s": 0.574406, "rmse_2s": 1.510968, "rmse_3s": 2.736794,
+               "rmse_4s": 4.191072, "rmse_5s": 5.884061, "rmse_avg": 2.979460,
+               "minade_9": 0.693154, "ade": 1.197760, "fde": 2.769479}
+PINNED_CV_RMSE_1S = 0.356029
+PINNED_STUDENT_VAL_LOSSES = [6.752073, 6.630495, 6.517625]
+PINNED_BERTSCORE_NOCOT = 0.949390
+
+
+def test_metrics_pinned(workdir):
+    meta = store.load_meta(workdir / "windows")
+    assert meta["counts"] == PINNED_COUNTS
+    report = json.loads((workdir / "train" / "eval" / "test.json").read_text())
+    got = {k: report["model"][k] for k in PINNED_TEST}
+    assert got == pytest.approx(PINNED_TEST, rel=1e-3)
+    assert report["constant_velocity"]["rmse_1s"] == pytest.approx(PINNED_CV_RMSE_1S, rel=1e-6)
+    sft = json.loads((workdir / "student" / "summary.json").read_text())
+    losses = [v["loss"] for v in sft["val_losses"]]
+    assert losses == pytest.approx(PINNED_STUDENT_VAL_LOSSES, rel=1e-3)
+    score = json.loads((workdir / "text" / "bertscore_nocot_vs_cot.json").read_text())
+    assert score["f1"] == pytest.approx(PINNED_BERTSCORE_NOCOT, abs=1e-3)
+
+
 def test_set_override_types():
     from cotdrive_jax.train import load_config
 
