@@ -8,7 +8,7 @@ twin's state_dict by `export.convert.torch_state_dict`), one set of batches (wri
 to a temp folder and read by every worker). Each side runs in its own subprocess so the
 thread settings and memory peaks are its own:
 - JAX: pinned to as many cores as torch has threads (XLA sizes its pool from that);
-- torch: OMP_WAIT_POLICY=PASSIVE at 2 threads and at 1 thread (DESIGN.md 9: never only
+- torch: OMP_WAIT_POLICY=PASSIVE at 2 threads and at 1 thread (docs/design.md 9.2: never only
   the spin-waiting default), `torch.set_num_threads`, eager and `torch.compile` (default
   mode, inductor, with Dynamo's allow_rnn so that nn.LSTM is traced into the one graph
   instead of breaking it 11 times; compile time reported).
@@ -226,7 +226,7 @@ def jax_train_setup(cfg, job: dict, batches: dict):
 
 def time_train_steps(step, state, batches: list, rng, repeats: int):
     """(state, first loss, seconds, times): one step for its loss, a warm-up pass, then
-    `repeats` timed passes over `batches` (`timed`), each step waited for (DESIGN.md 9:
+    `repeats` timed passes over `batches` (`timed`), each step waited for (docs/design.md 9.3:
     as train.py does)."""
     import jax
 

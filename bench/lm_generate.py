@@ -16,7 +16,7 @@ Measures, in one run:
   off so every row makes exactly new_tokens tokens, at batch 1 and 16, fp32 and bf16.
   Ours: Generator (jitted prefill + on-device decode loop), warm (compile times reported
   separately). transformers: `generate` in subprocesses with OMP_WAIT_POLICY=PASSIVE at 2
-  threads and at 1 thread (DESIGN.md sec. 9: never only torch's spin-waiting default);
+  threads and at 1 thread (docs/design.md 9.2: never only torch's spin-waiting default);
   bf16 there is the model cast to bfloat16. torch pads each batch to its longest prompt,
   ours to the next length bucket. Medians of `--repeats` calls after a warm-up call;
 - annotations/s for the paper's 16-scene measure: the 16 full prompts (~800-1400 tokens)

@@ -12,7 +12,7 @@ bf16 inputs with float32 accumulation (JAX: preferred_element_type=f32, as the m
 rate is that of the fastest of `--repeats` timed calls after a warm-up, each call waited
 for (an attainable ceiling: on this shared 2-vCPU VM a median mixes in other tenants).
 Here torch runs in subprocesses with OMP_WAIT_POLICY=PASSIVE at 2 and 1 threads
-(DESIGN.md 9); JAX in this process at the default (every core) and in a subprocess pinned
+(docs/design.md 9.2); JAX in this process at the default (every core) and in a subprocess pinned
 to one core.
 """
 

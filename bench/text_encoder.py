@@ -9,7 +9,7 @@ Measures, in one run:
   windows folder) or, by default, windows cut from a fresh 3-minute SUMO highway run;
 - those annotations (the realistic F_s inputs) encoded by the shipped MiniLM-L6 at batch
   64: ours (jitted, warm; fp32 and bf16) in this process, transformers' BertModel in
-  subprocesses with OMP_WAIT_POLICY=PASSIVE at 2 threads and at 1 thread (DESIGN.md sec. 9:
+  subprocesses with OMP_WAIT_POLICY=PASSIVE at 2 threads and at 1 thread (docs/design.md 9.2:
   never only torch's spin-waiting default), fp32 and bf16 autocast. Both sides get the
   same texts in the same length-sorted batches of 64; torch pads each batch to its longest
   text (its best case), ours to the next 16-token bucket. Sentences/s include tokenization

@@ -1,4 +1,4 @@
-"""Constant-velocity baseline (DESIGN.md section 6), scored by the same metric code.
+"""Constant-velocity baseline (docs/design.md section 6), scored by the same metric code.
 
 Rule (ours): the target's velocity is the displacement between its last two valid history
 points divided by the time between them ((step gap) * dt), so a gap in the history is

@@ -1,4 +1,4 @@
-"""Training losses (DESIGN.md section 5): pure, keyword-only, masked, jittable jnp functions.
+"""Training losses (docs/design.md section 5): pure, keyword-only, masked, jittable jnp functions.
 
 Units: positions, means and standard deviations are metres in the target frame; losses are
 nats. Trajectory parameters are the decoder's `traj` array, last axis

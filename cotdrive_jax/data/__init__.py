@@ -1,1 +1,1 @@
-"""Scenes -> tracks -> windows -> TFDS/grain batches (see DESIGN.md sections 1-3)."""
+"""Scenes -> tracks -> windows -> TFDS/grain batches (see docs/design.md sections 1-3)."""

@@ -1,4 +1,4 @@
-"""Maneuver labels (DESIGN.md section 2), vectorised over windows.
+"""Maneuver labels (docs/design.md section 2), vectorised over windows.
 
 Lateral, highway (CS-LSTM `preprocess_data.m`): compare the target's lane at t0 with
 its lane `lane_window_s` (4 s) later and earlier, each clamped to the track's ends.

@@ -1,4 +1,4 @@
-"""Train/val/test splits that never test on what training saw (DESIGN.md section 3).
+"""Train/val/test splits that never test on what training saw (docs/design.md section 3).
 
 A window's footprint is its recording over [t0 - history, t0 + future]: the target's
 and neighbours' history points are inputs, the target's future points are predicted.

@@ -1,4 +1,4 @@
-"""Prediction tasks (DESIGN.md section 1) and the window schema they produce.
+"""Prediction tasks (docs/design.md section 1) and the window schema they produce.
 
 A window is one prediction problem: a target agent at time t0, its history and future,
 and up to `max_neighbours` other agents' histories, all in the target's frame at t0:

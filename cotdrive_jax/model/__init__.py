@@ -1,4 +1,4 @@
-"""CoT-Drive forecaster in Flax NNX (DESIGN.md section 4): see forecaster.py."""
+"""CoT-Drive forecaster in Flax NNX (docs/design.md section 4): see forecaster.py."""
 
 from cotdrive_jax.model.config import (
            ENSEMBLES,

@@ -1,4 +1,4 @@
-"""Forecaster configuration (DESIGN.md section 4) and the ensemble specs.
+"""Forecaster configuration (docs/design.md section 4) and the ensemble specs.
 
 `model_config()` returns the paper's default (highway task shapes: 16 history points,
 25 future points, target + 8 neighbours, MiniLM's 384-d F_s). Training fills
@@ -18,7 +18,7 @@ import re
 
 import ml_collections
 
-# Maneuver-classifier architectures, in member order (DESIGN.md 4).
+# Maneuver-classifier architectures, in member order (docs/design.md section 4.5).
 ARCHS = ("mslstm", "tcn", "attn")
 ENSEMBLES = ("0", "1", "2", "3", "3x2", "3x3")
 NUM_AGENT_TYPES = 7  # tracks.AgentType 0..6

@@ -1,4 +1,4 @@
-"""Cross-modal Encoder (DESIGN.md 4): Q = W_Q F_s, K = W_K F_m, V = W_V F_p.
+"""Cross-modal Encoder (docs/design.md section 4.4): Q = W_Q F_s, K = W_K F_m, V = W_V F_p.
 
 F_s is one vector per window, F_m and F_p are sequences over the H history steps, and the
 decoder needs a sequence F_c (B, H, hidden). The query of step h is therefore

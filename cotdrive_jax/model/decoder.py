@@ -1,4 +1,4 @@
-"""Trajectory decoder (DESIGN.md 4): F_c over H steps -> bivariate Gaussians per mode.
+"""Trajectory decoder (docs/design.md 4.6): F_c over H steps -> bivariate Gaussians per mode.
 
 F_t' = MLP over the time axis mapping F_c (B, H, d) to (B, T, d) (a learned H -> T mixing of
 steps, ELU, then a per-step feature layer). For every maneuver mode m (one-hot of its

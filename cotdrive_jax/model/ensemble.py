@@ -1,4 +1,4 @@
-"""Deep ensemble of maneuver classifiers (DESIGN.md 4) and its aggregation.
+"""Deep ensemble of maneuver classifiers (docs/design.md section 4.5) and its aggregation.
 
 Three architectures read F_c (B, H, hidden) and give lateral and longitudinal logits:
 - MS-LSTM: one LSTM per temporal stride s in `mslstm_scales` over the steps
@@ -15,7 +15,7 @@ Aggregation (per factor, lateral and longitudinal): P_bar = mean_q P_q and
     H_bar = -(1/Q) sum_q sum_c P_bar(c) log P_q(c)
 summed over the two factors. With joint modes m = (lat, lon), P_q(m) = P_q(lat) P_q(lon)
 for each member and P_bar(m) = mean_q P_q(m) (mode_log_prob; not P_bar_lat * P_bar_lon,
-which differs with more than one member), this sum is exactly DESIGN.md's H_bar over joint
+which differs with more than one member), this sum is exactly docs/design.md's H_bar over joint
 modes: log P_q(m) splits into the two factors, and P_bar(m)'s marginals are P_bar_lat and
 P_bar_lon.
 """
@@ -160,7 +160,7 @@ def aggregate(logits, num_lat: int, num_lon: int) -> dict:
     lon = jax.nn.logsumexp(lon_q, 0) - math.log(q)
     entropy = -(jnp.exp(lat)[None] * lat_q).sum(-1).mean(0) \
         - (jnp.exp(lon)[None] * lon_q).sum(-1).mean(0)
-    # P_bar over joint modes (DESIGN.md 4): the mean of each member's joint
+    # P_bar over joint modes (docs/design.md section 4.5): the mean of each member's joint
     # P_q(lat) P_q(lon); its marginals are exactly lat and lon above.
     joint = lat_q[:, :, :, None] + lon_q[:, :, None, :]
     mode = (jax.nn.logsumexp(joint, 0) - math.log(q)).reshape(b, num_lat * num_lon)

@@ -1,4 +1,4 @@
-"""CoT-Drive forecaster (DESIGN.md 4): the four parts wired together.
+"""CoT-Drive forecaster (docs/design.md section 4): the four parts wired together.
 
     model = Forecaster(model_config(), rngs=nnx.Rngs(0))
     out = model(batch)          # deterministic (no dropout), jittable, static shapes

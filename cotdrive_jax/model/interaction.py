@@ -1,4 +1,4 @@
-"""Interaction-aware Encoder (DESIGN.md 4): attention over agents, per history frame.
+"""Interaction-aware Encoder (docs/design.md 4.3): attention over agents, per history frame.
 
 Per frame, every agent's input vector (inputs.py) -> MLP embed -> `interaction_layers`
 post-LN transformer layers (masked multi-head self-attention over the agents of that frame,

@@ -1,4 +1,4 @@
-"""Language-Instructed Encoder (DESIGN.md 4) and the raw-text entry point.
+"""Language-Instructed Encoder (docs/design.md section 4.2) and the raw-text entry point.
 
 F_s: the frozen text encoder's max-pooled annotation vector (B, D), usually cached
 (batch["text_feat"]), zeroed where batch["text_valid"] is False and layer-normalised.

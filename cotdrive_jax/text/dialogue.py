@@ -1,4 +1,4 @@
-"""The teacher's four-step dialogue (DESIGN.md section 7): messages, running it, parsing.
+"""The teacher's four-step dialogue (docs/design.md section 7): messages, running it, parsing.
 
 Steps, in order (`STEPS`): background and statistics -> interaction analysis -> risk
 assessment -> prediction. The templates live in `prompts/*.toml` (data, not code): each

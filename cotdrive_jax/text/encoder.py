@@ -6,7 +6,7 @@
 One module serves both families (DistilBERT = BERT without token types): embeddings ->
 post-LN encoder layers (fused QKV, exact or tanh GELU, additive mask) -> last hidden
 state. Pooling runs over the tokens of the attention mask, [CLS] and [SEP] included
-(as sentence-transformers does): "max" (DESIGN default for F_s) or "mean".
+(as sentence-transformers does): "max" (the F_s default, docs/design.md 4.2) or "mean".
 
 Throughput: texts are tokenized once, sorted by length, cut into batches of
 `batch_size` and padded to the next length bucket, so XLA compiles once per
