@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cotdrive_jax.data import pipeline, simulate, store  # noqa: E402
+from cotdrive_jax.data.array_source import ArraySource  # noqa: E402
 from cotdrive_jax.data.prepare import prepare  # noqa: E402
 from cotdrive_jax.data.readers import read_source  # noqa: E402
 from cotdrive_jax.data.tasks import get_task  # noqa: E402
@@ -112,7 +113,7 @@ def main(argv=None):
 
     prepared = work / "windows"
     prepare(source="highd", path=scenes, task="highway", out=prepared, seed=0)
-    mem = pipeline.ArraySource.from_dir(prepared, "train")
+    mem = ArraySource.from_dir(prepared, "train")
     rows.append(("grain batch 64, in-memory source",
                  batches_per_s(mem, batch=64, n_batches=args.batches), "batches/s", None))
     tf_src = load_tfds_source(prepared / "tfds", "train")

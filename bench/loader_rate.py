@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cotdrive_jax.data import forecast_inputs, pipeline  # noqa: E402
+from cotdrive_jax.data.array_source import ArraySource  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -38,7 +39,7 @@ def main(argv=None) -> None:
                                              random_access=not args.readahead)
     if args.in_memory:
         arrays = forecast_inputs.in_memory(arrays)
-    loader = pipeline.make_loader(pipeline.ArraySource(arrays), batch_size=args.batch_size,
+    loader = pipeline.make_loader(ArraySource(arrays), batch_size=args.batch_size,
                                   shuffle=True, seed=0, num_epochs=None, shard_index=0,
                                   shard_count=1, prefetch=2, read_threads=args.read_threads)
     it = iter(loader)

@@ -11,10 +11,10 @@ import pytest
 
 from cotdrive_jax import main as main_job
 from cotdrive_jax.data import pipeline, store
+from cotdrive_jax.data.feature_tables import load_features
 from cotdrive_jax.data.tasks import LATERAL
 from cotdrive_jax.data.tfds_builders import load_tfds_source
 from cotdrive_jax.text.dialogue import parse_annotation
-from cotdrive_jax.text.features import load_features
 from cotdrive_jax.text.jsonl import read_jsonl
 
 pytestmark = pytest.mark.slow

@@ -12,9 +12,9 @@ batch axis) plus
                                the feature table, or a row past its end)
 
 Row i of `<text_dir>/features/<slug>/{split}.npy` belongs to window i of the split
-(`text.features.load_features`); a table shorter than the split (a dataset built with a
-limit) leaves the remaining windows unannotated. Fields the model never reads (ids,
-world-frame origin, float64 times) stay on the host: `batch_fields` picks the rest.
+(`data.feature_tables.load_features`); a table shorter than the split (a dataset built
+with a limit) leaves the remaining windows unannotated. Fields the model never reads
+(ids, world-frame origin, float64 times) stay on the host: `batch_fields` picks the rest.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ import numpy as np
 
 from cotdrive_jax.data import store
 from cotdrive_jax.data import tasks as tasks_lib
-from cotdrive_jax.data.pipeline import ArraySource
+from cotdrive_jax.data.array_source import ArraySource
+from cotdrive_jax.data.feature_tables import load_features
 
 log = logging.getLogger(__name__)
 
@@ -98,8 +99,6 @@ def text_features(text_dir: str | Path, split: str, num_windows: int, *,
 
     text_feat is a `FeatureColumn` over the memory-mapped table (rows read on demand);
     text_valid is read in chunks (N bools)."""
-    from cotdrive_jax.text.features import load_features
-
     base = Path(text_dir) / "features"
     if slug and not (base / slug).is_dir():
         found = sorted(p.name for p in base.iterdir() if p.is_dir()) if base.is_dir() else []

@@ -18,7 +18,7 @@ disjoint within every epoch and together cover it; every process must use the sa
 seed), then batched with grain's `batch`, and only then each batch of indices is
 gathered from the source in one call (`ArraySource.gather` fancy-indexes each array;
 a TFDS ArrayRecord source reads the batch with `__getitems__`). Gathering per batch
-instead of per window keeps Python work per window out of the loop (DESIGN.md 8).
+instead of per window keeps Python work per window out of the loop (docs/design.md section 8).
 
 Prefetch: with `worker_count=0` a background thread keeps `prefetch` batches ready
 (`grain.experimental.ThreadPrefetchIterDataset`); with `worker_count>0` grain's
@@ -56,89 +56,17 @@ from pathlib import Path
 from typing import Any
 
 import grain
+import jax
 import numpy as np
 
-from cotdrive_jax.data import store
-from cotdrive_jax.data import tasks as tasks_lib
+from cotdrive_jax.data.array_source import ArraySource
+from cotdrive_jax.data.tfds_records import BatchReader
 from cotdrive_jax.io_utils import atomic_path
 
-
-class ArraySource:
-    """In-memory random-access source over one split's arrays (grain's protocol).
-
-    `len(src)`; `src[i]` -> {field: np.ndarray of the per-window shape} (views into the
-    arrays; scalar fields as 0-d arrays); `src.gather(indices)` -> {field: array with a
-    leading batch axis} (copies). Built from a path (`from_dir`) it pickles as that path,
-    so grain worker processes reload it instead of receiving the arrays.
-    """
-
-    def __init__(self, arrays: dict[str, np.ndarray], *,
-                 task: tasks_lib.TaskSpec | None = None):
-        if not arrays:
-            raise ValueError("ArraySource needs at least one array")
-        lengths = {k: len(v) for k, v in arrays.items()}
-        if len(set(lengths.values())) != 1:
-            raise ValueError(f"arrays differ in length: {lengths}")
-        if task is not None:
-            _check_schema(arrays, task)
-        # Arrays (memory maps included) as they are; array-likes that read on demand
-        # (forecast_inputs.FeatureColumn) stay lazy.
-        self._arrays = {k: np.ascontiguousarray(v) if isinstance(v, np.ndarray)
-                        and not isinstance(v, np.memmap) else v for k, v in arrays.items()}
-        self._len = next(iter(lengths.values()))
-        self._dir: tuple[str, str] | None = None
-
-    @classmethod
-    def from_dir(cls, root: str | os.PathLike, split: str) -> ArraySource:
-        """The windows of `root/windows/{split}/` (memory maps), checked against the task."""
-        task = store.task_from_meta(store.load_meta(root))
-        src = cls(store.load_split(root, split), task=task)
-        src._dir = (str(root), split)
-        return src
-
-    @property
-    def arrays(self) -> dict[str, np.ndarray]:
-        return self._arrays
-
-    def __len__(self) -> int:
-        return self._len
-
-    def __getitem__(self, index) -> dict[str, np.ndarray]:
-        i = int(index)
-        if not -self._len <= i < self._len:
-            raise IndexError(f"window {i} out of range for {self._len} windows")
-        return {k: v[i, ...] for k, v in self._arrays.items()}
-
-    def gather(self, indices) -> dict[str, np.ndarray]:
-        idx = np.asarray(indices, np.int64)
-        return {k: v[idx] for k, v in self._arrays.items()}
-
-    def __repr__(self) -> str:
-        where = f"{self._dir[0]}:{self._dir[1]}" if self._dir else "memory"
-        return f"ArraySource({where}, {self._len} windows, {len(self._arrays)} fields)"
-
-    def __getstate__(self):
-        if self._dir is not None:
-            return {"_dir": self._dir}
-        return self.__dict__
-
-    def __setstate__(self, state):
-        if "_arrays" in state:
-            self.__dict__.update(state)
-        else:
-            self.__dict__.update(ArraySource.from_dir(*state["_dir"]).__dict__)
-
-
-def _check_schema(arrays: dict[str, np.ndarray], task: tasks_lib.TaskSpec) -> None:
-    schema = tasks_lib.window_schema(task)
-    missing = sorted(set(schema) - set(arrays))
-    if missing:
-        raise ValueError(f"windows are missing fields {missing}")
-    for k, (shape, dtype) in schema.items():
-        a = arrays[k]
-        if a.shape[1:] != shape or a.dtype != dtype:
-            raise ValueError(f"field {k!r}: per-window {a.shape[1:]} {a.dtype}, "
-                             f"schema says {shape} {dtype}")
+# ArraySource lives in data/array_source.py; `pipeline.ArraySource` is the name the
+# README's example uses.
+__all__ = ["ArraySource", "batches_per_epoch", "default_shard", "make_loader",
+           "restore_iterator_state", "save_iterator_state"]
 
 
 class _GatherBatch(grain.transforms.Map):
@@ -155,10 +83,8 @@ class _GatherBatch(grain.transforms.Map):
         if self._reader is None:
             self._reader = False
             if hasattr(self.source, "dataset_info"):  # a TFDS data source
-                from cotdrive_jax.data import tfds_builders
-
-                if tfds_builders.BatchReader.supports(self.source):
-                    self._reader = tfds_builders.BatchReader(self.source)
+                if BatchReader.supports(self.source):
+                    self._reader = BatchReader(self.source)
         return self._reader
 
     def map(self, indices: np.ndarray) -> dict[str, np.ndarray]:
@@ -178,7 +104,6 @@ class _GatherBatch(grain.transforms.Map):
 
 def default_shard() -> tuple[int, int]:
     """(jax.process_index(), jax.process_count())."""
-    import jax
 
     return jax.process_index(), jax.process_count()
 

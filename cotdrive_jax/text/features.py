@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import hashlib
 import json
 import logging
@@ -44,8 +45,17 @@ from typing import Protocol
 import numpy as np
 
 from cotdrive_jax import cli_logging
+from cotdrive_jax.data.feature_tables import load_features
 from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
 from cotdrive_jax.io_utils import atomic_path, write_json
+from cotdrive_jax.text.encoder import load_text_encoder
+from cotdrive_jax.text.jsonl import iter_jsonl
+from cotdrive_jax.text.shard_workers import parse_shard, run_workers
+
+# load_features (the reader of the tables written here) lives in the data layer, which
+# the forecaster's batches read through; it is importable from here too.
+__all__ = ["DONE", "INDEX", "SHARDS", "Encoder", "FeatureCache", "encode_dataset",
+           "feature_slug", "iter_split", "key_shard", "load_features", "main", "text_key"]
 
 log = logging.getLogger(__name__)
 
@@ -236,7 +246,7 @@ class FeatureCache:
             todo = list(missing)
             bar = None
             if progress:
-                from tqdm import tqdm
+                from tqdm import tqdm  # why: progress bars only where asked for
 
                 # Per batch (encode's on_batch), with rate and ETA from the first one.
                 bar = tqdm(total=len(todo), unit="text", desc=f"encoding ({self.pool})",
@@ -253,8 +263,6 @@ class FeatureCache:
 def iter_split(path: Path, field: str) -> Iterator[tuple[int, int, str]]:
     """(record number, window index, text) of each record of a dataset split file,
     streaming; errors name the file and record."""
-    from cotdrive_jax.text.jsonl import iter_jsonl
-
     for n, (_, rec, _) in enumerate(iter_jsonl(path), 1):
         where = f"{path}: record {n} (id {rec.get('id', '?')})"
         index = rec.get("index")
@@ -279,8 +287,6 @@ def _fingerprint(files: dict[str, Path], field: str) -> dict:
 
 @contextlib.contextmanager
 def _locked(root: Path):
-    import fcntl
-
     root.mkdir(parents=True, exist_ok=True)
     with (root / ".lock").open("a") as f:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
@@ -327,9 +333,7 @@ def _assemble_split(cache: FeatureCache, path: Path, field: str, out: Path,
 
 
 def _encode_worker(job: dict) -> None:
-    from cotdrive_jax import cli_logging as logs
-
-    logs.setup()
+    cli_logging.setup()
     encode_dataset(**job)
 
 
@@ -365,8 +369,6 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
     if not present:
         raise FileNotFoundError(f"{dataset_dir}: none of {[p.name for p in files.values()]}")
     if workers > 1:
-        from cotdrive_jax.text.build_dataset import run_workers
-
         job = dict(dataset_dir=dataset_dir, encoder=encoder, pool=pool, field=field,
                    splits=tuple(splits), batch_size=batch_size, dtype=dtype,
                    shard_size=shard_size, assemble=False)
@@ -374,8 +376,6 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
                                       and i == 0} for i in range(workers)])
         n = workers
     if encoder is None or isinstance(encoder, str | Path):
-        from cotdrive_jax.text.encoder import load_text_encoder
-
         encoder = load_text_encoder(encoder, pool=pool or "max", dtype=dtype)
     elif pool is not None and pool != encoder.pool:
         raise ValueError(f"pool={pool!r} but the encoder pools with {encoder.pool!r}")
@@ -387,7 +387,7 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
         if not (n > 1 and marker.exists() and json.loads(marker.read_text()) == fingerprint):
             bar = None
             if progress:
-                from tqdm import tqdm
+                from tqdm import tqdm  # why: progress bars only where asked for
 
                 bar = tqdm(unit="text", desc=f"encoding ({encoder.pool})"
                            + (f" shard {k}/{n}" if n > 1 else ""), mininterval=1.0)
@@ -428,26 +428,6 @@ def encode_dataset(dataset_dir: str | Path, *, encoder: Encoder | str | None = N
     return written
 
 
-def load_features(dataset_dir: str | Path, split: str, *, slug: str | None = None,
-                  mmap: bool = False) -> np.ndarray:
-    """float32 (N, hidden) features of a split; `slug` picks the encoder folder (needed only
-    when features/ holds more than one); `mmap`: a read-only memory map, not a copy."""
-    base = Path(dataset_dir) / "features"
-    if slug is None:
-        found = sorted(p.name for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
-        if not found:
-            raise FileNotFoundError(f"{base}: no features; run python -m "
-                                    f"cotdrive_jax.text.features --dataset {dataset_dir}")
-        if len(found) > 1:
-            raise ValueError(f"{base}: features of several encoders {found}; pass slug=")
-        slug = found[0]
-    path = base / slug / f"{split}.npy"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no features for split {split!r}; run python -m "
-                                f"cotdrive_jax.text.features --dataset {dataset_dir}")
-    return np.load(path, mmap_mode="r" if mmap else None)
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Cache text-encoder features of a dataset's "
                                             "annotations (features/<encoder>-<pool>/).")
@@ -466,8 +446,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     cli_logging.setup()
-    from cotdrive_jax.text.build_dataset import parse_shard
-
     try:
         shard = parse_shard(args.shard)
         paths = encode_dataset(args.dataset, encoder=args.encoder, pool=args.pool,

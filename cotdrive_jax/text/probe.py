@@ -31,9 +31,9 @@ import numpy as np
 import scipy.optimize
 
 from cotdrive_jax.data import store
+from cotdrive_jax.data.feature_tables import load_features
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
 from cotdrive_jax.text.agreement import agreement
-from cotdrive_jax.text.features import load_features
 
 LABELS = {"lat": LATERAL, "lon": LONGITUDINAL}
 INPUTS = ("history", "F_s", "both")
