@@ -25,10 +25,12 @@ from cotdrive_jax.data.tracks import AgentType, TrackError
 from cotdrive_jax.data.windows import make_windows
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.build_dataset import build_text_dataset
-from cotdrive_jax.text.facts import SceneFacts, facts_from_split, scene_facts
+from cotdrive_jax.text.fact_types import SceneFacts
+from cotdrive_jax.text.facts import facts_from_split, scene_facts
 from cotdrive_jax.text.jsonl import read_jsonl
 from cotdrive_jax.text.teachers import get_teacher
-from cotdrive_jax.text.teachers.analytic import answers, reason, reason_direct
+from cotdrive_jax.text.teachers.analytic_answers import answers
+from cotdrive_jax.text.teachers.analytic_reasoning import reason, reason_direct
 from tests import fixtures as F
 from tests import text_scenes as ts
 

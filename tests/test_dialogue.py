@@ -10,7 +10,8 @@ from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, get_task
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.dialogue import DIRECT, STEPS, SectionError
 from cotdrive_jax.text.facts import scene_facts
-from cotdrive_jax.text.teachers.analytic import answers, reason
+from cotdrive_jax.text.teachers.analytic_answers import answers
+from cotdrive_jax.text.teachers.analytic_reasoning import reason
 from tests import text_scenes as ts
 
 HIGHWAY = get_task("highway")

@@ -15,9 +15,12 @@ from cotdrive_jax.text import dialogue
 from cotdrive_jax.text import driver_models as dm
 from cotdrive_jax.text.agreement import agreement
 from cotdrive_jax.text.agreement import main as agreement_main
-from cotdrive_jax.text.facts import describe, scene_facts
+from cotdrive_jax.text.facts import scene_facts
+from cotdrive_jax.text.facts_text import describe
 from cotdrive_jax.text.teachers import Teacher, get_teacher
-from cotdrive_jax.text.teachers.analytic import AnalyticTeacher, answers, reason
+from cotdrive_jax.text.teachers.analytic import AnalyticTeacher
+from cotdrive_jax.text.teachers.analytic_answers import answers
+from cotdrive_jax.text.teachers.analytic_reasoning import reason
 from tests import text_scenes as ts
 from tests.window_fixtures import small_task, write_prepared
 

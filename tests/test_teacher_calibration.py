@@ -17,7 +17,7 @@ from cotdrive_jax.text.dialogue import parse_annotation
 from cotdrive_jax.text.facts import facts_from_split
 from cotdrive_jax.text.map_facts import MapIndex
 from cotdrive_jax.text.teachers import get_teacher
-from cotdrive_jax.text.teachers.analytic import AnalyticParams
+from cotdrive_jax.text.teachers.analytic_params import AnalyticParams
 from tests import commonroad_fixtures as CF
 
 ANGLE, OFFSET = -44.0, (300.0, -50.0)

@@ -9,7 +9,9 @@ from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.dialogue import DIRECT, STEPS, SectionError
 from cotdrive_jax.text.facts import scene_facts
 from cotdrive_jax.text.teachers import ChatTeacher, Teacher, get_teacher
-from cotdrive_jax.text.teachers.analytic import AnalyticTeacher, answers, reason
+from cotdrive_jax.text.teachers.analytic import AnalyticTeacher
+from cotdrive_jax.text.teachers.analytic_answers import answers
+from cotdrive_jax.text.teachers.analytic_reasoning import reason
 from cotdrive_jax.text.teachers.local import LocalChatBackend, LocalTeacher
 from tests import text_scenes as ts
 

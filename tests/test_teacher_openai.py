@@ -399,12 +399,9 @@ def test_chat_teacher_runs_the_dialogue_against_the_server(tmp_path):
     from cotdrive_jax.text import dialogue
     from cotdrive_jax.text.facts import scene_facts
     from cotdrive_jax.text.teachers import ChatTeacher, Teacher, get_teacher
-    from cotdrive_jax.text.teachers.analytic import (
-        AnalyticTeacher,
-        answers,
-        reason,
-        reason_direct,
-    )
+    from cotdrive_jax.text.teachers.analytic import AnalyticTeacher
+    from cotdrive_jax.text.teachers.analytic_answers import answers
+    from cotdrive_jax.text.teachers.analytic_reasoning import reason, reason_direct
     from tests import text_scenes as ts
 
     task = get_task("highway")

@@ -11,7 +11,9 @@ import pytest
 from cotdrive_jax.data.tasks import get_task
 from cotdrive_jax.data.tracks import AgentType
 from cotdrive_jax.text import dialogue
-from cotdrive_jax.text.facts import SceneFacts, describe, facts_from_split, scene_facts
+from cotdrive_jax.text.fact_types import SceneFacts
+from cotdrive_jax.text.facts import facts_from_split, scene_facts
+from cotdrive_jax.text.facts_text import describe
 from cotdrive_jax.text.teachers import get_teacher
 from tests import text_scenes as ts
 from tests.window_fixtures import make_windows, small_task

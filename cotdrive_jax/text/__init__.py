@@ -21,7 +21,8 @@ from cotdrive_jax.text.dialogue import (
     parse_step,
     run_dialogue,
 )
-from cotdrive_jax.text.facts import SceneFacts, facts_from_split, scene_facts
+from cotdrive_jax.text.fact_types import SceneFacts
+from cotdrive_jax.text.facts import facts_from_split, scene_facts
 
 __all__ = ["STEPS", "DialogueResult", "SceneFacts", "SectionError", "annotation_maneuver",
            "facts_from_split", "parse_annotation", "parse_step", "run_dialogue",

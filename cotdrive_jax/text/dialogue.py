@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
-from cotdrive_jax.text.facts import SceneFacts, describe
+from cotdrive_jax.text.fact_types import SceneFacts
+from cotdrive_jax.text.facts_text import describe
 
 STEPS = ("background", "interaction", "risk", "prediction")
 DIRECT = "direct"  # the single-turn (no-CoT) request's key in DialogueResult.answers

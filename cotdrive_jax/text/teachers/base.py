@@ -12,7 +12,7 @@ from collections.abc import Iterator, Sequence
 from typing import Protocol, runtime_checkable
 
 from cotdrive_jax.text.dialogue import ChatBackend, DialogueResult, run_dialogue
-from cotdrive_jax.text.facts import SceneFacts
+from cotdrive_jax.text.fact_types import SceneFacts
 
 
 @runtime_checkable

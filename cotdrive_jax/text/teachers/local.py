@@ -26,7 +26,7 @@ from typing import Protocol, runtime_checkable
 
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.dialogue import DialogueResult, Message, SectionError
-from cotdrive_jax.text.facts import SceneFacts
+from cotdrive_jax.text.fact_types import SceneFacts
 
 
 @runtime_checkable
