@@ -84,6 +84,7 @@ def native_bf16(*, backend: str | None = None,
 
 def _jax_backend() -> str:
     try:
+        # deferred: the torch-only export side resolves dtypes without jax installed
         import jax
     except ImportError:  # the torch-only export side: only the CPU is considered
         return "cpu"

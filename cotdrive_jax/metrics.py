@@ -1,4 +1,4 @@
-"""Forecast metrics (DESIGN.md section 6), exact over many batches.
+"""Forecast metrics (docs/design.md section 6), exact over many batches.
 
 Every metric scores the **most probable** mode's means (argmax of the predicted mode
 probability); the ground-truth maneuver is never used at evaluation. Units: metres.
@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cotdrive_jax.data.tasks import get_task
 from cotdrive_jax.data.tracks import BIKE_TYPES, PEDESTRIAN_TYPES, VEHICLE_TYPES
 
 GROUPS = ("vehicle", "pedestrian", "bike")
@@ -252,7 +253,6 @@ class ForecastMetrics:
 def table_columns(task) -> list[tuple[str, str]]:
     """(result key, column header) of the paper's table for a task (TaskSpec or its name)."""
     if isinstance(task, str):
-        from cotdrive_jax.data.tasks import get_task
         task = get_task(task)
     if task.name == "nuscenes":
         return [("minade_5", "minADE_5"), ("minfde_5", "minFDE_5"), ("mr_5", "MR_5")]

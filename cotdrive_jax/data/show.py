@@ -144,9 +144,11 @@ def plot_window(window: dict[str, Any], meta: dict | None = None, ax=None, *,
     meta: the prepared directory's meta.json (for lane lines); None draws no lanes.
     Returns the axes.
     """
+    # deferred: matplotlib costs ~0.5 s at import and only drawing needs it
     from matplotlib.lines import Line2D
 
     if ax is None:
+        # deferred: pyplot only where no axes were passed in
         import matplotlib.pyplot as plt
 
         _, ax = plt.subplots(figsize=(5, 9))
@@ -248,6 +250,7 @@ def window_title(window: dict[str, Any], meta: dict | None = None) -> str:
 def save_window_png(window: dict[str, Any], meta: dict | None, path: str | os.PathLike, *,
                     dpi: int = 120, figsize: tuple[float, float] = (5.0, 9.0)) -> Path:
     """Draw the window and write the PNG atomically; returns the path."""
+    # deferred: matplotlib only when a PNG is drawn
     from matplotlib.figure import Figure
 
     # A bare Figure renders with Agg whatever backend pyplot uses (a notebook's stays).
@@ -306,6 +309,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--dpi", type=int, default=120)
     args = p.parse_args(argv)
+    # deferred: the CLI picks the Agg backend before pyplot loads
     import matplotlib
 
     matplotlib.use("Agg")

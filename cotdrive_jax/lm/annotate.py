@@ -54,10 +54,16 @@ from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
 from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import OUTPUT_MARKER, check_replaceable, write_json
+from cotdrive_jax.lm.generate import Generator
+from cotdrive_jax.lm.gguf import resolve_model_folder
+from cotdrive_jax.lm.load import load_hf
+from cotdrive_jax.lm.tokenizer import eos_ids, load_tokenizer, prompt_ids
 from cotdrive_jax.text import dialogue
 from cotdrive_jax.text.agreement import spread_indices
-from cotdrive_jax.text.build_dataset import dataset_name, window_id, windows_fingerprint
+from cotdrive_jax.text.annotate_split import dataset_name, window_id, windows_fingerprint
+from cotdrive_jax.text.encoder import load_text_encoder
 from cotdrive_jax.text.facts import facts_from_split
+from cotdrive_jax.text.features import encode_dataset
 from cotdrive_jax.text.split_writer import FEATURES_DIR, SplitWriter, prepare_out
 
 log = logging.getLogger(__name__)
@@ -68,7 +74,6 @@ FIELDS = ["id", "index", "split", "recording", "agent_id", "frame", "t0", "label
 
 def student_folder(spec: str | Path | None) -> Path:
     """The HF folder a --student argument names."""
-    from cotdrive_jax.lm.gguf import resolve_model_folder
 
     if spec in (None, "", "shipped"):
         return resolve_model_folder(None)
@@ -103,9 +108,6 @@ class StudentAnnotator:
 
     def __init__(self, folder: str | Path, *, dtype: str = "auto", batch_size: int = 16,
                  max_new_tokens: int = 320, progress: bool = False):
-        from cotdrive_jax.lm.generate import Generator
-        from cotdrive_jax.lm.load import load_hf
-        from cotdrive_jax.lm.tokenizer import eos_ids, load_tokenizer
 
         self.folder = Path(folder)
         self.model_id = model_id(self.folder)
@@ -124,7 +126,6 @@ class StudentAnnotator:
 
     def generate(self, prompts: Sequence[str]) -> tuple[list[str], list[int]]:
         """(texts, new-token counts) of the student's replies to these user prompts."""
-        from cotdrive_jax.lm.tokenizer import prompt_ids
 
         ids = [prompt_ids(self.tokenizer, p) for p in prompts]
         out = self.generator.generate(ids, max_new_tokens=self.max_new_tokens,
@@ -283,8 +284,6 @@ def main(argv=None) -> None:
     print(f"{args.out}: {meta['name']} by {meta['request']['teacher_version']}: {counts} "
           f"(unparsed: {failed}; {meta['annotations_per_s']} annotations/s)")
     if args.features:
-        from cotdrive_jax.text.encoder import load_text_encoder
-        from cotdrive_jax.text.features import encode_dataset
 
         encoder = load_text_encoder(args.encoder, pool=args.pool)
         paths = encode_dataset(args.out, encoder=encoder, pool=args.pool,

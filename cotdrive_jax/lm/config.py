@@ -18,6 +18,8 @@ import json
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from cotdrive_jax.text.hf_weights import read_config_json
+
 FAMILIES = ("llama", "qwen2", "gpt_neo", "phi")
 SUPPORTED_ACTS = ("silu", "gelu_new", "gelu_pytorch_tanh", "gelu", "relu")
 ROPE_TYPES = ("default", "linear")
@@ -157,8 +159,6 @@ class LMConfig:
 
     @classmethod
     def from_folder(cls, folder: str | Path) -> LMConfig:
-        from cotdrive_jax.text.hf_weights import read_config_json
-
         path, raw = read_config_json(folder)
         return cls.from_hf(raw, where=str(path))
 

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 from flax import nnx
+from safetensors.numpy import save_file
 
+from cotdrive_jax.io_utils import atomic_path, write_json
 from cotdrive_jax.lm import hf_keys
 from cotdrive_jax.lm.layers import CausalLM
 
@@ -58,9 +60,7 @@ def to_hf_state_dict(model: CausalLM) -> dict[str, np.ndarray]:
 
 def save_hf(model: CausalLM, folder: str | Path, tokenizer=None) -> Path:
     """Write config.json, model.safetensors (and the tokenizer's files) to `folder`."""
-    from safetensors.numpy import save_file
 
-    from cotdrive_jax.io_utils import atomic_path, write_json
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -41,9 +41,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from safetensors.numpy import save_file
 
 from cotdrive_jax import cli_logging
 from cotdrive_jax.io_utils import atomic_dir, write_json
+from cotdrive_jax.lm.load import load_hf
+from cotdrive_jax.lm.tokenizer import load_tokenizer
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +146,7 @@ def _is_complete(folder: Path, digest: str) -> bool:
 
 
 def _open(path: Path):
+    # deferred: the gguf reader only when a .gguf file is converted
     from gguf import GGUFReader
 
     if not path.exists():
@@ -261,6 +265,7 @@ def permute_like_llama_cpp(w: np.ndarray, n_head: int) -> np.ndarray:
 
 def read_tensors(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
     """(transformers config dict, {HF name: float32 array}) of a GGUF checkpoint."""
+    # deferred: dequantisation only at conversion
     from gguf.quants import dequantize
 
     path = Path(path)
@@ -307,6 +312,7 @@ def read_tensors(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
 
 def _save_tokenizer(path: Path, folder: Path) -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    # deferred: transformers costs seconds at import; only the tokenizer conversion needs it
     from transformers import AutoTokenizer
 
     try:
@@ -324,7 +330,6 @@ def convert_gguf(path: str | os.PathLike, out_dir: str | os.PathLike | None = No
     With `out_dir` None the folder is the content-hash cache entry (reused when it exists);
     an explicit `out_dir` is (re)written, atomically.
     """
-    from safetensors.numpy import save_file
 
     path = Path(path)
     if not path.exists():
@@ -364,8 +369,6 @@ def resolve_model_folder(path: str | os.PathLike | None = None) -> Path:
 
 def load_pretrained(path: str | os.PathLike | None = None, *, dtype: str = "float32"):
     """(model, cfg, tokenizer) from an HF folder or a .gguf file (None: shipped SmolLM2)."""
-    from cotdrive_jax.lm.load import load_hf
-    from cotdrive_jax.lm.tokenizer import load_tokenizer
 
     folder = resolve_model_folder(path)
     model, cfg = load_hf(folder, dtype=dtype)

@@ -21,12 +21,13 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from safetensors import SafetensorError, safe_open
 
 from cotdrive_jax.lm import hf_keys
 from cotdrive_jax.lm.config import LMConfig
 from cotdrive_jax.lm.layers import CausalLM
 from cotdrive_jax.lm.model import build_model
-from cotdrive_jax.text.hf_weights import params_from_table
+from cotdrive_jax.text.hf_weights import SafetensorsFolder, params_from_table
 
 
 class CheckpointError(ValueError):
@@ -57,10 +58,6 @@ class SafetensorsSource:
     """A folder's model.safetensors or its shards (text/hf_weights.SafetensorsFolder)."""
 
     def __init__(self, folder: Path):
-        from safetensors import SafetensorError
-
-        from cotdrive_jax.text.hf_weights import SafetensorsFolder
-
         self.where = str(folder)
         try:
             self.inner = SafetensorsFolder(folder)
@@ -87,8 +84,6 @@ class SafetensorsSource:
 
 
 def _first_unreadable(folder: Path) -> Path | None:
-    from safetensors import safe_open
-
     for path in sorted(folder.glob("*.safetensors")):
         try:
             safe_open(str(path), framework="np")
@@ -102,6 +97,7 @@ class TorchBinSource:
 
     def __init__(self, folder: Path):
         try:
+            # deferred: torch is optional (the torch extra): only .bin checkpoints need it
             import torch
         except ImportError as e:
             raise FileNotFoundError(f"{folder}: only pytorch_model.bin weights, which need "

@@ -12,18 +12,18 @@ from flax import nnx
 
 from cotdrive_jax.lm.cache import as_dtype
 from cotdrive_jax.lm.config import FAMILIES, LMConfig
+from cotdrive_jax.lm.gpt_neo import GPTNeoForCausalLM
 from cotdrive_jax.lm.layers import CausalLM
+from cotdrive_jax.lm.llama import LlamaForCausalLM
+from cotdrive_jax.lm.phi import PhiForCausalLM
 
 
 def model_class(model_type: str) -> type[CausalLM]:
     if model_type in ("llama", "qwen2"):
-        from cotdrive_jax.lm.llama import LlamaForCausalLM
         return LlamaForCausalLM
     if model_type == "gpt_neo":
-        from cotdrive_jax.lm.gpt_neo import GPTNeoForCausalLM
         return GPTNeoForCausalLM
     if model_type == "phi":
-        from cotdrive_jax.lm.phi import PhiForCausalLM
         return PhiForCausalLM
     raise ValueError(f"model_type={model_type!r} is not supported; the student LM implements "
                      f"{', '.join(FAMILIES)}")

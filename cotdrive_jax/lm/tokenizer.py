@@ -43,6 +43,7 @@ def load_tokenizer(folder: str | os.PathLike):
         raise FileNotFoundError(f"{folder}: no tokenizer files (tokenizer.json, "
                                 f"tokenizer_config.json, ...)")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    # deferred: transformers costs seconds at import; only loading a tokenizer needs it
     from transformers import AutoTokenizer
 
     tok = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)

@@ -46,6 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from tokenizers import Tokenizer
+from tokenizers.implementations import BertWordPieceTokenizer
 
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.text.hf_weights import EncoderConfig, load_params, read_config
@@ -201,8 +203,6 @@ def build_encoder(cfg: EncoderConfig, params: dict[str, np.ndarray] | None = Non
 # ---------------------------------------------------------------------------- tokenizer
 def load_tokenizer(folder: str | Path):
     """The folder's fast tokenizer (tokenizers.Tokenizer), without padding or truncation."""
-    from tokenizers import Tokenizer
-    from tokenizers.implementations import BertWordPieceTokenizer
 
     folder = Path(folder)
     if (folder / "tokenizer.json").is_file():

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from safetensors import safe_open
 
 SUPPORTED_ACTS = ("gelu", "gelu_new", "gelu_pytorch_tanh", "relu")
 
@@ -186,8 +187,6 @@ class SafetensorsFolder:
     """The tensors of a folder's safetensors file(s), by key, read on demand."""
 
     def __init__(self, folder: str | Path):
-        from safetensors import safe_open  # local import: only loading needs it
-
         self.folder = Path(folder)
         single = self.folder / "model.safetensors"
         index = self.folder / "model.safetensors.index.json"

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax.data import store
+from cotdrive_jax.data.readers import list_source_files
 from cotdrive_jax.data.readers.lanelets import LaneContext, RoadNetwork, parse_lanelets
 
 SPLITS = ("train", "val", "test")
@@ -89,7 +91,6 @@ def _source_files(meta: dict) -> dict[int, Path]:
         return {int(k): Path(v) for k, v in meta["files"].items()}
     if req.get("source") != "commonroad" or not req.get("path"):
         return {}
-    from cotdrive_jax.data.readers import list_source_files
 
     first = int(req.get("reader_options", {}).get("recording", 1))
     return {first + i: f for i, f in enumerate(list_source_files("commonroad", req["path"]))}
@@ -99,8 +100,6 @@ class MapIndex:
     """(recording, agent_id, frame) -> MapFacts for the windows of one prepared folder."""
 
     def __init__(self, windows_dir: str | Path):
-        from cotdrive_jax.data import store
-
         self.root = Path(windows_dir)
         meta = store.load_meta(self.root)
         self.files = _source_files(meta)
@@ -170,7 +169,6 @@ def load_map_index(windows_dir: str | Path) -> MapIndex:
 def windows_have_map(windows_dir: str | Path) -> bool:
     """Whether a prepared windows folder came from a source with a lanelet network (its
     meta.json `source`), i.e. whether `map=DIR` can give its windows map facts."""
-    from cotdrive_jax.data import store
 
     try:
         meta = store.load_meta(windows_dir)

@@ -27,6 +27,7 @@ from bokeh.server.server import Server
 
 from cotdrive_jax.view import data as view_data
 from cotdrive_jax.view.data import ANY, TextIndex, ViewError, WindowStore
+from cotdrive_jax.view.model import ModelHandle
 from cotdrive_jax.view.page import Layout, window_payload
 
 log = logging.getLogger(__name__)
@@ -51,7 +52,6 @@ class ModelSlot:
 
     def _load(self) -> None:
         try:
-            from cotdrive_jax.view.model import ModelHandle  # jax: only with a workdir
 
             handle = ModelHandle(self.workdir, self.config, text=self.text)
             if self.warm is not None and len(self.warm):

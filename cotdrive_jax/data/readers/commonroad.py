@@ -91,6 +91,7 @@ def _mid(v):
 
 
 def _read_cr_io(path: Path) -> tuple[dict, pd.DataFrame]:
+    # deferred: commonroad-io loads shapely and its XML stack (~1 s); the lxml path needs none of it
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.geometry.shape import Circle, Rectangle
     from commonroad.prediction.prediction import TrajectoryPrediction
@@ -153,6 +154,7 @@ def _text(node, path: str):
 
 
 def _read_xml(path: Path) -> tuple[dict, pd.DataFrame]:
+    # deferred: only this XML fallback reads with lxml
     from lxml import etree
 
     try:

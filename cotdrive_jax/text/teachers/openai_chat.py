@@ -62,6 +62,7 @@ from cotdrive_jax.text.answer_cache import (
     open_cache,
     sha256_hex,
 )
+from cotdrive_jax.text.teachers.base import ChatTeacher
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 DEFAULT_MODEL = "gpt-4-turbo"
@@ -481,6 +482,5 @@ def make_openai_teacher(*, max_concurrency: int = 4, **backend_options: Any):
         raise OpenAIConfigError(f"max_concurrency must be >= 1, got {max_concurrency!r}")
     backend_options.setdefault("max_in_flight", int(max_concurrency))
     backend = make_openai_backend(**backend_options)  # first: a missing key is the error
-    from cotdrive_jax.text.teachers.base import ChatTeacher  # lazy: no import cycle via registry
 
     return ChatTeacher(backend, max_concurrency=int(max_concurrency))
