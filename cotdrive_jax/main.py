@@ -32,12 +32,13 @@ import argparse
 import json
 import logging
 import shutil
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import cli_logging
+from cotdrive_jax import cli_logging, config_loader
 from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
 
 log = logging.getLogger("cotdrive_jax.main")
@@ -47,7 +48,7 @@ log = logging.getLogger("cotdrive_jax.main")
 # still trains and is tested on every window; windows without an annotation have no
 # language input (text_valid False), and the report gives the annotated fraction.
 TEXT_LIMIT = 700
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = config_loader.configs_dir()  # the packaged configs (the repo's configs/)
 
 
 def simulate_stage(workdir: Path, *, minutes: float, seed: int, lanes: int) -> Path:
@@ -146,11 +147,10 @@ def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
     """Train the forecaster on the job's windows and Highway-Text features."""
     from cotdrive_jax import train
 
-    cfg = train.load_config(config)
+    cfg = config_loader.load_config(config)
     # Absolute: evaluate and resumed runs read them from config.json, from any cwd.
     cfg.data.windows, cfg.data.text = str(windows.resolve()), str(text.resolve())
-    for item in overrides:
-        set_override(cfg, item)
+    config_loader.apply_overrides(cfg, overrides)
     out = workdir / "train"
     request = {**_request(cfg), "text_request": _text_request(text)}  # text rebuilt in place
     done = out / "summary.json"
@@ -168,36 +168,6 @@ def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
 
     write_json(done, summary)
     return out, summary
-
-
-def set_override(cfg, item: str) -> None:
-    """`"train.epochs=2"`: set a config field, converted to the type of its default."""
-    key, sep, value = item.partition("=")
-    if not sep:
-        raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-    *path, leaf = key.strip().split(".")
-    node = cfg
-    for part in path:
-        node = node[part]
-    if leaf not in node:
-        raise KeyError(f"--set {item!r}: the config has no field {key!r}")
-    old = node[leaf]
-    if isinstance(old, bool):
-        if value.lower() not in ("true", "false", "1", "0"):
-            raise ValueError(f"--set {item!r}: {key} is a bool (true/false)")
-        new = value.lower() in ("true", "1")
-    elif isinstance(old, int | float | str):
-        new = type(old)(value)
-    elif old is None:  # an unset placeholder (e.g. data.limit): of its declared type
-        kind = node.get_ref(leaf).get_type() if hasattr(node, "get_ref") else None
-        try:
-            new = (kind(value) if kind in (int, float, str) else json.loads(value))
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"--set {item!r}: {key} takes a value of type "
-                             f"{getattr(kind, '__name__', kind)}") from e
-    else:
-        raise ValueError(f"--set {item!r}: {key} is a {type(old).__name__}; set its fields")
-    node[leaf] = new
 
 
 def _request(cfg) -> dict:
@@ -220,10 +190,9 @@ def student_stage(workdir: Path, text: Path, *, config: str, overrides: list[str
     """Stage-1 SFT of the student LM on the job's Highway-Text (lm.finetune)."""
     from cotdrive_jax.lm import finetune
 
-    cfg = finetune.load_config(config)
+    cfg = config_loader.load_config(config)
     cfg.data.dataset = str(text.resolve())
-    for item in overrides:
-        set_override(cfg, item)
+    config_loader.apply_overrides(cfg, overrides, "--student-set")
     out = workdir / "student"
     # The config and the teacher dataset's own request: Highway-Text is rebuilt in place
     # when --text-limit or the teacher changes, and a student of the old text is stale.
@@ -300,15 +269,10 @@ def main(argv=None) -> None:
                    help="text encoder dtype (auto: bf16 where the machine has native bf16)")
     p.add_argument("--student-dtype", default="auto", choices=DTYPE_CHOICES,
                    help="the student's annotation dtype (auto: as --encoder-dtype)")
-    p.add_argument("--config", default=str(CONFIGS / "sumo_highway.py"),
-                   help="forecaster config file[:args] (default configs/sumo_highway.py)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --set train.epochs=1 (repeatable)")
-    p.add_argument("--student-config", default=f"{CONFIGS / 'student_smollm2.py'}:main_job",
-                   help="student SFT config file[:args] (default: the CPU budget of "
-                        "configs/student_smollm2.py)")
-    p.add_argument("--student-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="student config override, e.g. --student-set train.max_steps=4")
+    config_loader.add_config_flags(p, default="sumo_highway", what="forecaster config")
+    config_loader.add_config_flags(p, flag="--student-config", set_flag="--student-set",
+                                   default="student_smollm2:main_job",
+                                   what="student SFT config (default: the CPU budget)")
     p.add_argument("--student-windows", type=int, default=8,
                    help="test windows the student annotates (spread over those the teacher "
                         "annotated; 16 at --student-batch-size 16 is the paper's 16-scene "
@@ -316,7 +280,8 @@ def main(argv=None) -> None:
     p.add_argument("--student-max-new-tokens", type=int, default=300,
                    help="generation budget per annotation (teacher answers: ~230-260 tokens)")
     p.add_argument("--student-batch-size", type=int, default=8)
-    args = p.parse_args(argv)
+    argv = config_loader.dotted_flags(sys.argv[1:] if argv is None else argv)
+    args = p.parse_args(config_loader.dotted_flags(argv, "--student-config", "--student-set"))
     cli_logging.setup()
     workdir = Path(args.workdir)
     t0 = time.perf_counter()

@@ -33,9 +33,10 @@ import jax
 import ml_collections
 from flax import nnx
 
-from cotdrive_jax import config_common, evaluate
+from cotdrive_jax import evaluate
 from cotdrive_jax import sharding as sharding_lib
 from cotdrive_jax import train as train_lib
+from cotdrive_jax.configs import common as config_common
 from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.metrics import markdown_table
 from cotdrive_jax.model import Forecaster

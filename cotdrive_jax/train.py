@@ -56,8 +56,8 @@ process's on the same global batch up to float summation order (tests/test_distr
 
 from __future__ import annotations
 
+import argparse
 import copy
-import importlib.util
 import json
 import logging
 import math
@@ -75,8 +75,9 @@ import numpy as np
 import optax
 from flax import nnx
 
-from cotdrive_jax import cli_logging
+from cotdrive_jax import cli_logging, config_loader
 from cotdrive_jax import sharding as sharding_lib
+from cotdrive_jax.config_loader import load_config, load_config_module  # noqa: F401 (train.X)
 from cotdrive_jax.data import forecast_inputs, pipeline
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import atomic_path, write_json
@@ -92,24 +93,6 @@ class NonFiniteLoss(FloatingPointError):
 
 
 # ----------------------------------------------------------------------------- configs
-def load_config(spec: str | Path) -> ml_collections.ConfigDict:
-    """`"configs/highd.py:tiny,ensemble=3x3"` -> that file's get_config("tiny,ensemble=3x3")."""
-    path, _, arg = str(spec).partition(":")
-    module = load_config_module(path)
-    return module.get_config(arg or None)
-
-
-def load_config_module(path: str | Path):
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} not found")
-    name = f"cotdrive_config_{path.stem}"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def data_folders(config) -> dict[str, Any]:
     """{"windows", "text", "slug"} for the config; errors name a missing folder.
 
@@ -550,25 +533,24 @@ def _exit(code: int, several: bool, cause: BaseException) -> None:
 
 
 def main(argv=None) -> None:
-    from absl import app, flags
-    from ml_collections import config_flags
+    """The command line; `argv` includes the program name (default sys.argv)."""
+    p = argparse.ArgumentParser(prog="python -m cotdrive_jax.train",
+                                description=__doc__.split("\n\n")[0])
+    config_loader.add_config_flags(p, what="training config")
+    p.add_argument("--workdir", required=True,
+                   help="run folder (resumed when it has checkpoints)")
+    args = p.parse_args(config_loader.dotted_flags((sys.argv if argv is None else argv)[1:]))
 
-    flags_ = flags.FLAGS
-    if "config" not in flags_:
-        config_flags.DEFINE_config_file("config", None, "training config file (configs/*.py"
-                                        "[:arg]); --config.a.b=v overrides fields",
-                                        lock_config=True)
-        flags.DEFINE_string("workdir", None, "run folder (resumed when it has checkpoints)")
-        flags.mark_flags_as_required(["config", "workdir"])
-
-    def run(_):
+    def run():
         quiet_libraries()
         several = False
         try:
+            config = config_loader.load_config(args.config, args.set)
+            config.lock()  # an override may set fields, not add them
             several = sharding_lib.maybe_initialize_distributed()
             if several and not sharding_lib.is_lead():
                 logging.getLogger("cotdrive_jax").setLevel(logging.WARNING)  # process 0 logs
-            summary = train_and_evaluate(flags_.config, flags_.workdir)
+            summary = train_and_evaluate(config, args.workdir)
         except (FileNotFoundError, ValueError, NonFiniteLoss) as e:
             where = f"process {jax.process_index()} of {jax.process_count()}: " if several else ""
             print(f"error: {where}{e}", file=sys.stderr)
@@ -576,7 +558,7 @@ def main(argv=None) -> None:
         except Exception as e:
             if not several:
                 raise
-            import traceback
+            import traceback  # stdlib, only on a failure of one process of several
 
             traceback.print_exc()
             _exit(1, several, e)
@@ -589,7 +571,7 @@ def main(argv=None) -> None:
               f"{summary['devices']} device(s); best {summary['best_metric']} "
               f"{summary['best']} at step {summary['best_step']} -> {summary['workdir']}")
 
-    app.run(run, argv=argv)
+    run()
 
 
 if __name__ == "__main__":

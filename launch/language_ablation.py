@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sweep  # noqa: E402  (launch/sweep.py: train + evaluate one run)
 
+from cotdrive_jax import config_loader  # noqa: E402
 from cotdrive_jax.data import store  # noqa: E402
 from cotdrive_jax.metrics import markdown_table, table_columns  # noqa: E402
 from cotdrive_jax.text.field_features import SLUG, encode_fields  # noqa: E402
@@ -186,7 +187,7 @@ def markdown(summary: dict, columns, cv: dict, probes: dict) -> str:
 
 def run_all(jobs: list[tuple[str, dict]], spec: str, args) -> list[dict]:
     """Train and evaluate every (name, overrides), `args.procs` at a time."""
-    common = [sweep._flag(*kv.split("=", 1)) for kv in args.set]
+    common = [sweep._flag(*config_loader.split_pair(kv)) for kv in args.set]
     if args.procs > 1:  # each run on one core: no thread pool shared across runs
         os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
                                                            *ONE_THREAD]))
@@ -206,7 +207,8 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=Path, default=None,
                    help="already prepared windows (instead of --data)")
     p.add_argument("--workdir", type=Path, required=True)
-    p.add_argument("--config", default="configs/ngsim.py", help="configs/FILE.py[:arg]")
+    p.add_argument("--config", default="configs/ngsim.py",
+                   help="configs/FILE.py[:arg] or a packaged config's name[:arg]")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--epochs", type=int, default=4,
                    help="epochs per run (4: one cosine cycle of the config's SGDR)")
@@ -224,8 +226,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.workdir = args.workdir.resolve()
     args.workdir.mkdir(parents=True, exist_ok=True)
-    path, colon, arg = args.config.partition(":")
-    spec = str((REPO / path).resolve() if not Path(path).is_absolute() else path) + colon + arg
+    spec = config_loader.absolute_spec(args.config)
     variants = [v for v in args.variants.split(",") if v]
     if unknown := sorted(set(variants) - set(VARIANTS)):
         raise SystemExit(f"--variants {unknown}: choose from {VARIANTS}")

@@ -3,9 +3,10 @@
 # driving every accelerator of its node (or its CPU cores); the "data" mesh spans them all.
 #
 #   sbatch --nodes=4 launch/slurm_train.sbatch configs/highd.py /shared/runs/highd/train
-#   sbatch launch/slurm_train.sbatch configs/highd.py /shared/runs/hd --config.train.epochs=8
+#   sbatch launch/slurm_train.sbatch highd /shared/runs/hd --set train.epochs=8
 #
-# Arguments: CONFIG, WORKDIR, then any --config.KEY=VALUE overrides. Run it from the
+# Arguments: CONFIG (a file or a packaged name, [:ARG]), WORKDIR, then any --set KEY=VALUE
+# (or --config.KEY=VALUE) overrides. Run it from the
 # repository (or set COTDRIVE_REPO): every node must see the code, the prepared data and
 # WORKDIR at the same paths, i.e. on shared storage (orbax writes one checkpoint from all
 # processes). train.batch_size is the global batch: a multiple of the device count.
@@ -30,8 +31,8 @@
 
 set -euo pipefail
 
-CONFIG=${1:?usage: sbatch launch/slurm_train.sbatch CONFIG WORKDIR [--config.KEY=VALUE ...]}
-WORKDIR=${2:?usage: sbatch launch/slurm_train.sbatch CONFIG WORKDIR [--config.KEY=VALUE ...]}
+CONFIG=${1:?usage: sbatch launch/slurm_train.sbatch CONFIG WORKDIR [--set KEY=VALUE ...]}
+WORKDIR=${2:?usage: sbatch launch/slurm_train.sbatch CONFIG WORKDIR [--set KEY=VALUE ...]}
 shift 2
 cd "${COTDRIVE_REPO:-$SLURM_SUBMIT_DIR}"
 

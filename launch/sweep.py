@@ -1,11 +1,11 @@
 """Run a config's sweep locally and print one comparison table.
 
     python launch/sweep.py --config configs/sumo_highway.py --workdir runs/sweep_hw
-    python launch/sweep.py --config configs/highd.py:tiny --workdir /tmp/sw --procs 2 \
+    python launch/sweep.py --config highd:tiny --workdir /tmp/sw --procs 2 \
         --set train.epochs=1 --max-runs 2
 
 The config file's `sweep(add)` calls `add(**{"model.ensemble": "3x2"})` once per run;
-each run trains (`python -m cotdrive_jax.train --config SPEC --config.KEY=VALUE ...`) in
+each run trains (`python -m cotdrive_jax.train --config SPEC --set KEY=VALUE ...`) in
 WORKDIR/<run name>/ and is then evaluated (`python -m cotdrive_jax.evaluate`, figures off)
 on --split. Runs go one after another, or --procs N at a time (separate processes; on a
 small CPU they share its cores). Logs: WORKDIR/<run name>.log. A run whose evaluation
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import importlib.util
 import json
 import os
 import re
@@ -32,10 +31,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def collect(config_path: str) -> list[dict]:
-    """The override dicts of the config file's sweep(add), in order."""
-    spec = importlib.util.spec_from_file_location("cotdrive_sweep_config", config_path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    """The override dicts of the config file's (or packaged name's) sweep(add), in order."""
+    from cotdrive_jax.config_loader import load_config_module
+
+    module = load_config_module(config_path)
     if not hasattr(module, "sweep"):
         raise SystemExit(f"{config_path} has no sweep(add)")
     runs: list[dict] = []
@@ -51,7 +50,19 @@ def run_name(overrides: dict) -> str:
 
 
 def _flag(key: str, value) -> str:
-    return f"--config.{key}={value}"
+    return f"--set={key}={value}"
+
+
+def check_overrides(spec: str, common: list[str], runs: list[dict]) -> None:
+    """Every run's overrides applied to the config here, before any run starts: a
+    misspelt key fails at once, naming the nearest key (config_loader)."""
+    from cotdrive_jax.config_loader import load_config
+
+    for r in runs:
+        try:
+            load_config(spec, [*common, *(f"{k}={v}" for k, v in r["overrides"].items())])
+        except ValueError as e:
+            raise SystemExit(f"run {r['name']}: {e}") from None
 
 
 def run_one(spec: str, name: str, overrides: dict, common: list[str], root: Path,
@@ -66,7 +77,7 @@ def run_one(spec: str, name: str, overrides: dict, common: list[str], root: Path
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     train = [sys.executable, "-m", "cotdrive_jax.train", f"--config={spec}",
-             f"--workdir={work}", "--config.train.progress=False", *common,
+             f"--workdir={work}", _flag("train.progress", False), *common,
              *(_flag(k, v) for k, v in overrides.items())]
     evaluate = [sys.executable, "-m", "cotdrive_jax.evaluate", "--workdir", str(work),
                 "--split", split, "--figures", "0"]
@@ -119,7 +130,8 @@ def table(runs: list[dict], root: Path, split: str) -> tuple[str, dict]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", required=True, help="configs/FILE.py[:arg]")
+    p.add_argument("--config", required=True,
+                   help="configs/FILE.py[:arg] or a packaged config's name[:arg]")
     p.add_argument("--workdir", required=True, type=Path, help="one folder per run inside")
     p.add_argument("--procs", type=int, default=1, help="runs at a time (processes)")
     p.add_argument("--split", default="test", choices=("val", "test"))
@@ -131,12 +143,17 @@ def main(argv=None) -> int:
     p.add_argument("--list", action="store_true", help="print the run names and stop")
     args = p.parse_args(argv)
 
+    from cotdrive_jax import config_loader
+
     # The runs execute with cwd=REPO: resolve both paths against the caller's cwd here.
-    path, colon, arg = args.config.partition(":")
-    path = str(Path(path).resolve())
-    args.config = path + colon + arg
+    try:
+        args.config = config_loader.absolute_spec(args.config)
+        for kv in args.set:
+            config_loader.split_pair(kv)  # KEY=VALUE, else an error
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
     args.workdir = args.workdir.resolve()
-    overrides = collect(path)
+    overrides = collect(config_loader.split_spec(args.config)[0])
     runs = [{"name": run_name(o), "overrides": o} for o in overrides]
     if args.only:
         runs = [r for r in runs if r["name"] in args.only]
@@ -145,12 +162,8 @@ def main(argv=None) -> int:
     if args.list:
         print("\n".join(r["name"] for r in runs))
         return 0
-    common = []
-    for kv in args.set:
-        key, eq, value = kv.partition("=")
-        if not eq:
-            raise SystemExit(f"--set {kv!r}: expected KEY=VALUE")
-        common.append(_flag(key, value))
+    check_overrides(args.config, args.set, runs)
+    common = [f"--set={kv}" for kv in args.set]
     args.workdir.mkdir(parents=True, exist_ok=True)
     print(f"{len(runs)} runs of {args.config} in {args.workdir} ({args.procs} at a time)",
           flush=True)

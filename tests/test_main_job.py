@@ -186,23 +186,23 @@ def test_metrics_pinned(workdir):
 
 
 def test_set_override_types():
-    from cotdrive_jax.train import load_config
+    """The main job's --set / --student-set go through config_loader (typed, nearest key)."""
+    from cotdrive_jax.config_loader import apply_override as set_override
+    from cotdrive_jax.config_loader import load_config
 
     cfg = load_config(main_job.CONFIGS / "sumo_highway.py")
-    main_job.set_override(cfg, "train.epochs=3")
-    main_job.set_override(cfg, "model.use_language=false")
-    main_job.set_override(cfg, "train.lr=0.01")
+    set_override(cfg, "train.epochs=3")
+    set_override(cfg, "model.use_language=false")
+    set_override(cfg, "train.lr=0.01")
     assert (cfg.train.epochs, cfg.model.use_language, cfg.train.lr) == (3, False, 0.01)
-    with pytest.raises(KeyError, match="no field 'train.epoch'"):
-        main_job.set_override(cfg, "train.epoch=3")
+    with pytest.raises(ValueError, match="no field 'train.epoch'; did you mean 'train.epochs'"):
+        set_override(cfg, "train.epoch=3")
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        main_job.set_override(cfg, "train.epochs")
-    from cotdrive_jax.lm.finetune import load_config as student_config
-
-    scfg = student_config(f"{main_job.CONFIGS / 'student_smollm2.py'}")
-    main_job.set_override(scfg, "data.limit=4")  # an unset placeholder field
-    main_job.set_override(scfg, "model=/some/folder")
+        set_override(cfg, "train.epochs")
+    scfg = load_config(f"{main_job.CONFIGS / 'student_smollm2.py'}")
+    set_override(scfg, "data.limit=4", "--student-set")  # an unset placeholder field
+    set_override(scfg, "model=/some/folder", "--student-set")
     assert (scfg.data.limit, scfg.model) == (4, "/some/folder")
     for bad in ("data.val_limit=true", "data.val_limit=abc", "data.val_limit=1e3"):
-        with pytest.raises(ValueError, match="takes a value of type int"):
-            main_job.set_override(scfg, bad)
+        with pytest.raises(ValueError, match="--student-set .*takes a value of type int"):
+            set_override(scfg, bad, "--student-set")

@@ -262,7 +262,7 @@ def tiny_model(job_file: Path) -> None:
     SMOKE_FORECASTER on top."""
     import ml_collections
 
-    from cotdrive_jax import config_common
+    from cotdrive_jax.configs import common as config_common
 
     job = json.loads(job_file.read_text())
     c = ml_collections.ConfigDict({"model": job["model"], "train": {}, "eval": {}})

@@ -13,7 +13,6 @@ a no-op (the arguments are stored in meta.json).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import logging
 import time
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import __version__, cli_logging
+from cotdrive_jax import __version__, cli_logging, config_loader
 from cotdrive_jax.data import duplicates, store
 from cotdrive_jax.data.audit import LeakageCheck
 from cotdrive_jax.data.readers import iter_source, merge_meta, merge_tables
@@ -276,8 +275,9 @@ def main(argv=None) -> None:
     p.add_argument("--dt", type=float, default=None,
                    help="commonroad: time step to trust instead of the file's")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="a reader option, e.g. frame_rate=2.5, sort_rows=True, "
-                        "check_units=False (repeatable)")
+                   type=config_loader.option,
+                   help="a reader option, e.g. frame_rate=2.5, sort_rows=true, "
+                        "check_units=false (repeatable)")
     p.add_argument("--split-by", default="auto", choices=RULES,
                    help="auto (default): the source's own split, else whole recording "
                         "groups (10 or more), else time blocks within each recording; "
@@ -290,11 +290,7 @@ def main(argv=None) -> None:
     overrides = {k: v for k, v in (("max_neighbours", args.max_neighbours),
                                    ("stride", args.stride)) if v is not None}
     reader_options = {"dt": args.dt} if args.dt is not None else {}
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            p.error(f"--option takes KEY=VALUE, got {item!r}")
-        reader_options[key] = _literal(value)
+    reader_options.update(args.option)
     try:
         meta = prepare(source=args.source, path=args.path, task=args.task, out=args.out,
                        seed=args.seed, skip_bad_tracks=args.skip_bad_tracks,
@@ -305,14 +301,6 @@ def main(argv=None) -> None:
         # Bad input is the user's to fix: the message names file, row and column.
         p.exit(2, f"prepare: error: {e}\n")
     summary(meta, args.out)
-
-
-def _literal(text: str):
-    """A Python literal (2.5, True, 'x') where it parses, else the text itself."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def summary(meta: dict, out) -> None:

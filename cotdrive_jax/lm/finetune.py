@@ -52,6 +52,7 @@ metrics file is checked before a resume trims it.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import logging
@@ -65,7 +66,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cotdrive_jax import cli_logging
+from cotdrive_jax import cli_logging, config_loader
+from cotdrive_jax.config_loader import load_config  # noqa: F401 (finetune.load_config)
 from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.io_utils import atomic_dir, write_json
 from cotdrive_jax.lm import sft_data
@@ -649,42 +651,29 @@ def export_student(graphdef, params, rest, tok, out: Path, *, source: Path, step
     return out
 
 
-def load_config(spec: str):
-    """A config from `path.py[:arg]` (its get_config(arg))."""
-    import importlib.util
-
-    path, _, arg = spec.partition(":")
-    module_spec = importlib.util.spec_from_file_location("_student_config", path)
-    if module_spec is None or not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: no such config file")
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    if not callable(getattr(module, "get_config", None)):
-        raise ValueError(f"{path}: a config file must define get_config(arg)")
-    return module.get_config(arg or None)
-
-
 def main(argv=None) -> None:
-    from absl import app, flags
-    from ml_collections import config_flags
+    """The command line; `argv` includes the program name (default sys.argv)."""
+    p = argparse.ArgumentParser(prog="python -m cotdrive_jax.lm.finetune",
+                                description=__doc__.split("\n\n")[0])
+    config_loader.add_config_flags(p, what="student config")
+    p.add_argument("--workdir", required=True,
+                   help="output folder (checkpoints, metrics, student)")
+    args = p.parse_args(config_loader.dotted_flags((sys.argv if argv is None else argv)[1:]))
 
-    config_flags.DEFINE_config_file("config", None, "student config file (path.py[:arg])",
-                                    lock_config=True)
-    flags.DEFINE_string("workdir", None, "output folder (checkpoints, metrics, student)")
-    flags.mark_flags_as_required(["config", "workdir"])
-
-    def run(_):
+    def run():
         cli_logging.setup(force=True)
         for name in ("absl", "orbax", "jax"):
             logging.getLogger(name).setLevel(logging.WARNING)
         try:
-            summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
+            config = config_loader.load_config(args.config, args.set)
+            config.lock()  # an override may set fields, not add them
+            summary = train(config, args.workdir)
         except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2) from e
         print(json.dumps({k: v for k, v in summary.items() if k != "val_losses"}, indent=1))
 
-    app.run(run, argv=argv)
+    run()
 
 
 if __name__ == "__main__":

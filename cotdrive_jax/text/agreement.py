@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cotdrive_jax import config_loader
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, TaskSpec
 from cotdrive_jax.text.dialogue import annotation_future, annotation_maneuver
@@ -182,11 +183,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="windows, spread over the split")
     ap.add_argument("--teacher", default="analytic")
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                    help="teacher option (JSON value or string)")
+                    type=config_loader.option,
+                    help="teacher option (true/false, a number, a literal or JSON, else "
+                         "text)")
     ap.add_argument("--no-cot", action="store_true", help="the single-turn variant")
     ap.add_argument("--json", type=Path, default=None, help="also write the report here")
     args = ap.parse_args(argv)
-    from cotdrive_jax.text.teachers import get_teacher, parse_options
+    from cotdrive_jax.text.teachers import get_teacher
 
     task = store.task_from_meta(store.load_meta(args.windows))
     arrays = store.load_split(args.windows, args.split)
@@ -195,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # The analytic teacher gets map=<--windows> where the windows have a lanelet map
     # (CommonRoad), as in build_dataset; --option map=False: the history-only teacher.
     teacher = get_teacher(args.teacher, **with_default_map(
-        args.teacher, parse_options(args.option), args.windows))
+        args.teacher, dict(args.option), args.windows))
     indices = spread_indices(len(arrays["lat"]), args.limit)
     report = evaluate_teacher(teacher, arrays, task, indices, cot=not args.no_cot)
     report.update(windows_dir=str(args.windows), split=args.split)

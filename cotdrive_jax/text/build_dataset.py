@@ -68,7 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import cli_logging
+from cotdrive_jax import cli_logging, config_loader
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS
 from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
@@ -84,7 +84,7 @@ from cotdrive_jax.text.agreement import spread_indices
 from cotdrive_jax.text.facts import facts_from_split
 from cotdrive_jax.text.jsonl import count_lines, iter_jsonl
 from cotdrive_jax.text.split_writer import FEATURES_DIR, SplitWriter, prepare_out
-from cotdrive_jax.text.teachers import get_teacher, parse_options
+from cotdrive_jax.text.teachers import get_teacher
 from cotdrive_jax.text.teachers.analytic import with_default_map
 from cotdrive_jax.text.teachers.openai_chat import OpenAIRequestError
 
@@ -577,6 +577,7 @@ def main(argv=None) -> None:
     p.add_argument("--split", action="append", choices=SPLITS, default=None,
                    help="only these splits (repeatable; default all)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   type=config_loader.option,
                    help="teacher option, e.g. model=gpt-4-turbo max_concurrency=8")
     p.add_argument("--batch", type=int, default=256,
                    help="windows per durable write (one fsync each; default 256): a kill "
@@ -617,7 +618,7 @@ def main(argv=None) -> None:
             sample = args.text_sample if args.text_sample == "paper" else int(args.text_sample)
             meta = build_text_sample(
                 windows=args.windows, out=args.out, sample=sample, teacher_name=args.teacher,
-                teacher_options=parse_options(args.option), cot=not args.no_cot,
+                teacher_options=dict(args.option), cot=not args.no_cot,
                 force=args.force, progress=not args.no_progress)
             print(f"{args.out}: {meta['name']} by {meta['request']['teacher']}: "
                   + ", ".join(f"{s} {n}" for s, n in meta["counts"].items())
@@ -628,7 +629,7 @@ def main(argv=None) -> None:
             raise ValueError("several --windows folders only with --text-sample")
         meta = build_text_dataset(
             windows=args.windows[0], out=args.out, teacher_name=args.teacher,
-            teacher_options=parse_options(args.option), cot=not args.no_cot,
+            teacher_options=dict(args.option), cot=not args.no_cot,
             limit=args.limit, splits=tuple(args.split or SPLITS), force=args.force,
             progress=not args.no_progress, shard=shard, workers=args.workers,
             batch=args.batch)

@@ -133,6 +133,7 @@ from typing import Any
 
 import numpy as np
 
+from cotdrive_jax import config_loader
 from cotdrive_jax.data import validate as V
 from cotdrive_jax.data.resample import resample
 from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, assign_splits
@@ -831,20 +832,6 @@ def export_cslstm_mat(table: TrackTable, out_dir: str | Path, *, seed: int,
 # ============================================================================ CLI
 
 
-def _parse_option(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--option wants key=value, got {text!r}")
-    k, v = text.split("=", 1)
-    for conv in (int, float):
-        try:
-            return k, conv(v)
-        except ValueError:
-            pass
-    if v.lower() in ("true", "false"):
-        return k, v.lower() == "true"
-    return k, v
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cotdrive_jax.data.readers.cslstm_mat",
                                  description="CS-LSTM .mat export of any supported source")
@@ -857,7 +844,7 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--fractions", type=float, nargs=3, default=list(DEFAULT_FRACTIONS))
     ex.add_argument("--split", choices=SPLIT_RULES, default="auto")
     ex.add_argument("--skip-bad-tracks", action="store_true")
-    ex.add_argument("--option", type=_parse_option, action="append", default=[],
+    ex.add_argument("--option", type=config_loader.option, action="append", default=[],
                     help="reader option key=value (repeatable)")
     args = ap.parse_args(argv)
     from cotdrive_jax.data.readers import read_source

@@ -9,7 +9,7 @@ evaluation in about 4 minutes in float32; see SIZE below); `:paper` is the paper
 (hidden 64, 3 interaction layers, ensemble 3x2, 16 epochs of every training window).
 """
 
-from cotdrive_jax import config_common as common
+from cotdrive_jax.configs import common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.main --workdir runs/sumo_highway",
@@ -28,7 +28,7 @@ def get_config(arg=None):
     c = common.base_config(name="sumo_highway", task="highway",
                            windows="runs/sumo_highway/windows",
                            text="runs/sumo_highway/text/highway", prepare=PREPARE,
-                           arg=_strip(arg, "paper"),
+                           arg=common.strip_word(arg, "paper"),
                            size=None if a.paper else size_for_main_job)
     return c
 
@@ -49,12 +49,6 @@ def size_for_main_job(c):
     c.train.ckpt_every = 1000
     c.train.log_every = 50
     c.eval.val_windows = 1024
-
-
-def _strip(arg, word):
-    if not arg:
-        return arg
-    return ",".join(p for p in arg.split(",") if p.strip() != word) or None
 
 
 def sweep(add):

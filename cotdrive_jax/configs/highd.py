@@ -6,7 +6,7 @@
 Needs the highD CSV files (not shipped); prepare the windows and Highway-Text first (PREPARE).
 """
 
-from cotdrive_jax import config_common as common
+from cotdrive_jax.configs import common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.prepare --source highd --path /path/to/highD/data"

@@ -6,7 +6,7 @@
 Needs the ApolloScape prediction txt files (not shipped); prepare windows and Urban-Text first.
 """
 
-from cotdrive_jax import config_common as common
+from cotdrive_jax.configs import common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.prepare --source apolloscape --path"

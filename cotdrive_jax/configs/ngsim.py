@@ -7,7 +7,7 @@ Needs the NGSIM trajectory files (not shipped; or CS-LSTM's .mat files with --so
 prepare the windows and Highway-Text first (PREPARE).
 """
 
-from cotdrive_jax import config_common as common
+from cotdrive_jax.configs import common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.prepare --source ngsim --path /path/to/ngsim --task"

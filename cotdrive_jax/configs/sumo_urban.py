@@ -6,7 +6,7 @@
 Simulate, prepare and annotate first (PREPARE).
 """
 
-from cotdrive_jax import config_common as common
+from cotdrive_jax.configs import common
 
 PREPARE = "\n".join([
     "python -m cotdrive_jax.data.simulate urban --minutes 10 --seed 0 --out"

@@ -1,13 +1,13 @@
-"""Shared pieces of the training configs (big_vision style).
+"""The fields every forecaster config shares (big_vision style).
 
 Every config file defines `get_config(arg=None) -> ml_collections.ConfigDict` and
 `sweep(add)`. `arg` is the text after the colon of `--config configs/highd.py:ARG`: a
 comma-separated list of `key=value` pairs and bare words (a bare word is `word=True`),
-parsed by `parse_arg` against typed defaults, e.g.
+typed by ARG_DEFAULTS (cotdrive_jax.config_loader.parse_arg), e.g.
 
     --config configs/highd.py:tiny                  # the small variant (tests, smoke runs)
-    --config configs/highd.py:tiny,ensemble=3x3     # plus a model override
-    --config configs/highd.py --config.train.epochs=2   # any field from the command line
+    --config highd:tiny,ensemble=3x3                # by name, plus a model override
+    --config configs/highd.py --set train.epochs=2  # any field from the command line
 
 `base_config` builds the fields every dataset shares (paper defaults: Adam, cosine
 annealing with warm restarts from 1e-3 to 1e-5, 16 epochs, batch 64, alpha 0.5, gradient
@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import ml_collections
 
+from cotdrive_jax.config_loader import parse_arg
+from cotdrive_jax.model import model_config
+
 # `arg` words every config understands (values are typed by these defaults).
 ARG_DEFAULTS = {
     "tiny": False,  # small model, few steps: tests and smoke runs
@@ -32,68 +35,12 @@ ARG_DEFAULTS = {
 ENSEMBLES = ("0", "1", "2", "3", "3x2", "3x3")
 
 
-def parse_arg(arg: str | None, *, lazy: bool = False, **spec) -> ml_collections.ConfigDict:
-    """`"tiny,ensemble=3x3"` -> ConfigDict(tiny=True, ensemble="3x3", ...).
-
-    `spec` gives every known key with a default whose type converts the value (bools accept
-    1/0/true/false/yes/no). An unknown key is an error unless `lazy`, in which case its type
-    is guessed (int, float, else str).
-    """
-    res = ml_collections.ConfigDict(dict(spec))
-    if not arg:
-        return res
-    for part in arg.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        key, eq, value = part.partition("=")
-        key = key.strip()
-        if key not in spec:
-            if not lazy:
-                raise ValueError(f"config arg {key!r} unknown; known: {sorted(spec)}")
-            res[key] = _guess(value) if eq else True
-            continue
-        default = spec[key]
-        if not eq:
-            if not isinstance(default, bool):
-                raise ValueError(f"config arg {key!r} needs a value ({key}=...)")
-            res[key] = True
-        else:
-            res[key] = _convert(key, value.strip(), default)
-    return res
-
-
-def _convert(key: str, value: str, default):
-    if isinstance(default, bool):
-        low = value.lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"config arg {key}={value!r}: not a boolean")
-    try:
-        return type(default)(value)
-    except ValueError as e:
-        raise ValueError(f"config arg {key}={value!r}: expected {type(default).__name__}") from e
-
-
-def _guess(value: str):
-    for t in (int, float):
-        try:
-            return t(value)
-        except ValueError:
-            pass
-    return value
-
-
 def base_config(*, name: str, task: str, windows: str, text: str, prepare: str,
                 arg: str | None = None, size=None) -> ml_collections.ConfigDict:
     """The fields every dataset's config shares. `task` is "highway" or "urban".
 
     `size(c)`, when given, resizes the defaults (a dataset's own budget) before the `arg`
     variants and overrides (tiny, ensemble=, bf16, epochs=) apply, so those always win."""
-    from cotdrive_jax.model import model_config
-
     a = parse_arg(arg, **ARG_DEFAULTS)
     c = ml_collections.ConfigDict()
     c.name = name
@@ -197,3 +144,10 @@ def sweep_ensembles_and_ablations(add) -> None:
     add(**{"model.use_interaction": False})
     add(**{"model.cross": "mlp"})
     add(**{"model.decoder": "mlp"})
+
+
+def strip_word(arg: str | None, word: str) -> str | None:
+    """`arg` without the bare word `word` (a config's own arg, before base_config's)."""
+    if not arg:
+        return arg
+    return ",".join(p for p in arg.split(",") if p.strip() != word) or None
