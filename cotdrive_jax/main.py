@@ -272,7 +272,7 @@ def main(argv=None) -> None:
     config_loader.add_config_flags(p, default="sumo_highway", what="forecaster config")
     config_loader.add_config_flags(p, flag="--student-config", set_flag="--student-set",
                                    default="student_smollm2:main_job",
-                                   what="student SFT config (default: the CPU budget)")
+                                   what="student SFT config")
     p.add_argument("--student-windows", type=int, default=8,
                    help="test windows the student annotates (spread over those the teacher "
                         "annotated; 16 at --student-batch-size 16 is the paper's 16-scene "
