@@ -38,8 +38,21 @@ from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import cli_logging, config_loader
+from cotdrive_jax import cli_logging, config_loader, train
+from cotdrive_jax.data import simulate, store
+from cotdrive_jax.data.prepare import prepare, summary
+from cotdrive_jax.data.show import save_window_png
+from cotdrive_jax.data.tasks import SPLITS
 from cotdrive_jax.dtypes import CHOICES as DTYPE_CHOICES
+from cotdrive_jax.evaluate import evaluate, evaluate_text_sources
+from cotdrive_jax.io_utils import write_json
+from cotdrive_jax.lm import finetune
+from cotdrive_jax.lm.annotate import annotate_windows
+from cotdrive_jax.text.build_dataset import build_text_dataset
+from cotdrive_jax.text.encoder import load_text_encoder
+from cotdrive_jax.text.evaluate import bertscore, paired_texts
+from cotdrive_jax.text.features import encode_dataset
+from cotdrive_jax.text.jsonl import read_jsonl
 
 log = logging.getLogger("cotdrive_jax.main")
 # Windows annotated and encoded per split by default. Encoding is the job's costliest stage
@@ -52,8 +65,6 @@ CONFIGS = config_loader.configs_dir()  # the packaged configs (the repo's config
 
 
 def simulate_stage(workdir: Path, *, minutes: float, seed: int, lanes: int) -> Path:
-    from cotdrive_jax.data import simulate
-
     out = workdir / "scenes"
     done = out / "simulation.json"
     if done.exists():
@@ -69,8 +80,6 @@ def simulate_stage(workdir: Path, *, minutes: float, seed: int, lanes: int) -> P
 
 
 def windows_stage(workdir: Path, scenes: Path, *, seed: int) -> tuple[Path, dict]:
-    from cotdrive_jax.data.prepare import prepare, summary
-
     out = workdir / "windows"
     meta = prepare(source="highd", path=scenes, task="highway", out=out, seed=seed)
     summary(meta, out)
@@ -78,9 +87,6 @@ def windows_stage(workdir: Path, scenes: Path, *, seed: int) -> tuple[Path, dict
 
 
 def picture_stage(workdir: Path, windows: Path, meta: dict) -> Path:
-    from cotdrive_jax.data import store
-    from cotdrive_jax.data.show import save_window_png
-
     test = store.load_split(windows, "test")
     # Prefer a lane change with neighbours around: the most informative picture.
     score = (test["lat"] != 0) * 100 + test["agent_valid"].sum(1)
@@ -93,8 +99,6 @@ def picture_stage(workdir: Path, windows: Path, meta: dict) -> Path:
 def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
                splits: tuple[str, ...] | None = None,
                among: dict[str, list[int]] | None = None) -> Path:
-    from cotdrive_jax.data.tasks import SPLITS
-    from cotdrive_jax.text.build_dataset import build_text_dataset
 
     out = workdir / "text" / ("highway" if cot else "highway_nocot")
     # force: this is the job's own folder; a changed request (teacher version, limit)
@@ -108,9 +112,6 @@ def text_stage(workdir: Path, windows: Path, *, cot: bool, limit: int | None,
 
 
 def features_stage(text: Path, *, dtype: str, splits: tuple[str, ...] | None = None) -> dict:
-    from cotdrive_jax.text.encoder import load_text_encoder
-    from cotdrive_jax.text.features import encode_dataset
-
     # dtype auto: bf16 where it is native (2.5x the fp32 rate there, features within cosine
     # 0.99998 of fp32), float32 where bf16 would be emulated (bench/text_encoder.py).
     encoder = load_text_encoder(None, pool="max", dtype=dtype)
@@ -122,8 +123,6 @@ def features_stage(text: Path, *, dtype: str, splits: tuple[str, ...] | None = N
 
 def bertscore_stage(out: Path, pred: Path, ref: Path, *, label: str) -> dict:
     """BERTScore of `pred`'s test annotations against `ref`'s (paired by window id)."""
-    from cotdrive_jax.io_utils import write_json
-    from cotdrive_jax.text.evaluate import bertscore, paired_texts
 
     request = {"pred": str(pred), "ref": str(ref),
                "pred_meta": json.loads((pred / "meta.json").read_text())["request"],
@@ -145,7 +144,6 @@ def bertscore_stage(out: Path, pred: Path, ref: Path, *, label: str) -> dict:
 def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
                 overrides: list[str]) -> tuple[Path, dict]:
     """Train the forecaster on the job's windows and Highway-Text features."""
-    from cotdrive_jax import train
 
     cfg = config_loader.load_config(config)
     # Absolute: evaluate and resumed runs read them from config.json, from any cwd.
@@ -164,7 +162,6 @@ def train_stage(workdir: Path, windows: Path, text: Path, *, config: str,
         shutil.rmtree(out)
     summary = train.train_and_evaluate(cfg, out)
     summary["request"] = request
-    from cotdrive_jax.io_utils import write_json
 
     write_json(done, summary)
     return out, summary
@@ -180,15 +177,12 @@ def _text_request(text: Path) -> dict:
 
 
 def evaluate_stage(train_dir: Path) -> dict:
-    from cotdrive_jax.evaluate import evaluate
-
     return evaluate(train_dir, "test")
 
 
 def student_stage(workdir: Path, text: Path, *, config: str, overrides: list[str]
                   ) -> tuple[Path, dict]:
     """Stage-1 SFT of the student LM on the job's Highway-Text (lm.finetune)."""
-    from cotdrive_jax.lm import finetune
 
     cfg = config_loader.load_config(config)
     cfg.data.dataset = str(text.resolve())
@@ -207,7 +201,6 @@ def student_stage(workdir: Path, text: Path, *, config: str, overrides: list[str
     if (out / "summary.json").exists():
         log.info("student: %s is complete, skipping the fine-tuning", out)
         return out / finetune.STUDENT_DIR, json.loads((out / "summary.json").read_text())
-    from cotdrive_jax.io_utils import write_json
 
     write_json(marker, request)  # before training: what a resumed run must match
     summary = finetune.train(cfg, out)
@@ -224,7 +217,6 @@ def student_text_stage(workdir: Path, windows: Path, student: Path, teacher: Pat
     """The student's annotations of `limit` test windows and their text features, in the
     text-dataset layout (lm.annotate). The windows are spread over those the teacher
     annotated (all of them unless --text-limit), so the two can be compared."""
-    from cotdrive_jax.lm.annotate import annotate_windows
 
     out = workdir / "text" / "highway_student"
     annotated = annotated_indices(teacher, "test")
@@ -240,14 +232,11 @@ def student_text_stage(workdir: Path, windows: Path, student: Path, teacher: Pat
 
 def annotated_indices(text: Path, split: str) -> list[int]:
     """Window indices of a text dataset's `split` records."""
-    from cotdrive_jax.text.jsonl import read_jsonl
 
     return [r["index"] for r in read_jsonl(text / f"{split}.jsonl")]
 
 
 def text_sources_stage(train_dir: Path, *, teacher: Path, student: Path) -> dict:
-    from cotdrive_jax.evaluate import evaluate_text_sources
-
     return evaluate_text_sources(train_dir, {"teacher": teacher, "student": student},
                                  print_table=False)
 
