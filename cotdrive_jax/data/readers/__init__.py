@@ -30,6 +30,8 @@ from pathlib import Path
 from cotdrive_jax.data import validate as V
 from cotdrive_jax.data.readers.apolloscape import read_apolloscape
 from cotdrive_jax.data.readers.commonroad import read_commonroad
+from cotdrive_jax.data.readers.cslstm_export import export_cslstm_mat
+from cotdrive_jax.data.readers.cslstm_read import read_cslstm_mat
 from cotdrive_jax.data.readers.highd import read_highd
 from cotdrive_jax.data.readers.ngsim import read_ngsim
 from cotdrive_jax.data.tracks import TrackError, TrackTable
@@ -38,22 +40,6 @@ __all__ = ["READERS", "ReaderSpec", "export_cslstm_mat", "list_source_files",
            "read_apolloscape", "read_commonroad", "read_cslstm_mat", "read_highd",
            "iter_source", "merge_meta", "merge_tables", "read_ngsim",
            "read_source"]
-
-
-def __getattr__(name: str):
-    # cslstm_mat is imported lazily so `python -m cotdrive_jax.data.readers.cslstm_mat`
-    # runs without runpy's "found in sys.modules" warning.
-    if name in ("read_cslstm_mat", "export_cslstm_mat"):
-        from cotdrive_jax.data.readers import cslstm_mat
-
-        return getattr(cslstm_mat, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def _read_cslstm_mat(path, **options) -> TrackTable:
-    from cotdrive_jax.data.readers.cslstm_mat import read_cslstm_mat
-
-    return read_cslstm_mat(path, **options)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +53,7 @@ class ReaderSpec:
 READERS: dict[str, ReaderSpec] = {
     "highd": ReaderSpec(read_highd, ("*_tracks.csv",), numbered=False),
     "ngsim": ReaderSpec(read_ngsim, ("*.txt", "*.csv"), numbered=True),
-    "cslstm_mat": ReaderSpec(_read_cslstm_mat, ("*.mat",), numbered=False,
+    "cslstm_mat": ReaderSpec(read_cslstm_mat, ("*.mat",), numbered=False,
                              whole_directory=True),
     "apolloscape": ReaderSpec(read_apolloscape, ("*.txt",), numbered=True),
     "commonroad": ReaderSpec(read_commonroad, ("*.xml",), numbered=True),
