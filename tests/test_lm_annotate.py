@@ -10,7 +10,7 @@ import pytest
 from cotdrive_jax.data import store
 from cotdrive_jax.lm import annotate
 from cotdrive_jax.text import dialogue
-from cotdrive_jax.text.build_dataset import window_id
+from cotdrive_jax.text.annotate_split import window_id
 from cotdrive_jax.text.evaluate import paired_texts
 from cotdrive_jax.text.jsonl import read_jsonl
 from tests.lm_fixtures import dataset_texts, text_dataset, tiny_llama
