@@ -34,6 +34,7 @@ def print_rows(rows, width: int = 78) -> None:
 
 def median_time(fn, repeats: int) -> float:
     """Median wall seconds of `repeats` calls of `fn` (warm it up first)."""
+    # why: common.py stays importable without numpy
     import numpy as np
 
     times = []

@@ -46,7 +46,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import median_time, print_rows  # noqa: E402
 
+from cotdrive_jax.data import simulate, store  # noqa: E402
+from cotdrive_jax.data.tasks import get_task  # noqa: E402
+from cotdrive_jax.data.windows import make_windows, split_windows  # noqa: E402
 from cotdrive_jax.io_utils import write_json  # noqa: E402
+from cotdrive_jax.text.dialogue import student_prompt  # noqa: E402
+from cotdrive_jax.text.facts import facts_from_split  # noqa: E402
 
 TORCH_SETTINGS = (2, 1)  # threads, each with OMP_WAIT_POLICY=PASSIVE
 BATCHES = (1, 16)
@@ -60,19 +65,11 @@ def log(msg: str) -> None:
 
 # ---------------------------------------------------------------------------- prompts
 def student_prompts(args) -> tuple[list[str], str]:
-    from cotdrive_jax.data import store
-    from cotdrive_jax.text.dialogue import student_prompt
-    from cotdrive_jax.text.facts import facts_from_split
-
     if args.windows:
         arrays = store.load_split(args.windows, "test")
         task = store.task_from_meta(store.load_meta(args.windows))
         source = str(args.windows)
     else:
-        from cotdrive_jax.data import simulate
-        from cotdrive_jax.data.tasks import get_task
-        from cotdrive_jax.data.windows import make_windows, split_windows
-
         task = get_task("highway")
         table = simulate.simulate_highway(args.sim_minutes, seed=0, progress=False)
         arrays = split_windows(make_windows(table, task, seed=0))["test"]
@@ -92,6 +89,7 @@ def measure(gen_fn, prompts, new_tokens: int, repeats: int) -> dict:
 
 # ------------------------------------------------------------------------------- Flax
 def flax_section(folder: Path, ids: list[list[int]], eos: tuple[int, ...], args) -> dict:
+    # why: the package's LM loads JAX (the torch side's process never imports it)
     from cotdrive_jax.lm.generate import Generator
     from cotdrive_jax.lm.load import load_hf
 
@@ -152,6 +150,7 @@ def flax_section(folder: Path, ids: list[list[int]], eos: tuple[int, ...], args)
 # ------------------------------------------------------------------------------ torch
 def torch_worker(payload: Path, out: Path) -> None:
     """Runs in a subprocess whose OMP_* environment was set before torch was imported."""
+    # why: torch loads only in the torch side's process (never beside JAX)
     import torch
     from transformers import AutoModelForCausalLM
 
@@ -249,11 +248,13 @@ def main(argv=None):
     if args.torch_worker:
         return torch_worker(*args.torch_worker)
 
+    # why: the package's LM loads JAX (the torch side's process never imports it)
     from cotdrive_jax.lm.tokenizer import eos_ids, load_tokenizer, prompt_ids
 
     notes = []
     t = time.perf_counter()
     if args.model is None:
+        # why: the package's LM loads JAX (the torch side's process never imports it)
         from cotdrive_jax.lm.gguf import convert_gguf, shipped_smollm2_gguf
 
         gguf = shipped_smollm2_gguf()
@@ -268,6 +269,7 @@ def main(argv=None):
     if args.ann_prompt_tokens:
         ids = [p[: args.ann_prompt_tokens] for p in ids]
     eos = eos_ids(tok)
+    # why: the package's LM loads JAX (the torch side's process never imports it)
     from cotdrive_jax.lm.config import LMConfig
 
     cfg = LMConfig.from_folder(folder)
@@ -352,6 +354,7 @@ def main(argv=None):
                  f"{args.prompt_tokens} tokens)", diff,
                  "logit", None))
 
+    # why: JAX loads only where it runs (the torch side's process never imports it)
     import jax
 
     def strip(d):

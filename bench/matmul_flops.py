@@ -32,6 +32,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, print_rows, python_cmd, result  # noqa: E402
 
+from cotdrive_jax.io_utils import write_json  # noqa: E402
+
 # (name, m, k, n): square ceilings, then the model's GEMMs at training batch 64.
 SHAPES = (("square 512", 512, 512, 512), ("square 1024", 1024, 1024, 1024),
           ("square 2048", 2048, 2048, 2048),
@@ -52,6 +54,7 @@ def _best_rate(fn, flops: float, repeats: int) -> float:
 
 def jax_rates(repeats: int = 5, shapes=SHAPES) -> dict[str, dict[str, float]]:
     """{dtype: {shape name: FLOP/s}} for jitted jnp.dot."""
+    # why: JAX loads only where it runs (the torch side's process never imports it)
     import jax
     import jax.numpy as jnp
 
@@ -71,6 +74,7 @@ def jax_rates(repeats: int = 5, shapes=SHAPES) -> dict[str, dict[str, float]]:
 
 def torch_rates(repeats: int = 5, shapes=SHAPES) -> dict[str, dict[str, float]]:
     """{dtype: {shape name: FLOP/s}} for torch.matmul at the current thread setting."""
+    # why: torch loads only in the torch side's process (never beside JAX)
     import torch
 
     out: dict[str, dict[str, float]] = {}
@@ -94,6 +98,7 @@ def best(rates: dict[str, float]) -> float:
 
 def _worker(kind: str, repeats: int, out: Path) -> None:
     if kind == "torch":
+        # why: torch loads only in the torch side's process (never beside JAX)
         import torch
 
         torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
@@ -123,7 +128,6 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.worker:
         return _worker(args.worker[0], args.repeats, Path(args.worker[1]))
-    from cotdrive_jax.io_utils import write_json
 
     measured = {}
     with tempfile.TemporaryDirectory() as tmp:

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from forecaster import TRAIN_BATCH  # noqa: E402
+from forecaster_job import TRAIN_BATCH  # noqa: E402
 from hlo_stats import matmul_ms  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

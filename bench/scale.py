@@ -52,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import machine  # noqa: E402
 
+from cotdrive_jax.data import simulate  # noqa: E402
 from cotdrive_jax.io_utils import write_json  # noqa: E402
 
 MINUTES = 10.0
@@ -118,8 +119,6 @@ def run_measured(cmd: list[str], log: Path) -> dict:
 
 def generate(work: Path, recordings: int) -> Path:
     """work/scenes with `recordings` highD recordings (made once, extended as needed)."""
-    from cotdrive_jax.data import simulate
-
     scenes = work / "scenes"
     scenes.mkdir(parents=True, exist_ok=True)
     for r in range(1, recordings + 1):

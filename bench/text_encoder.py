@@ -40,7 +40,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import print_rows  # noqa: E402
 
+from cotdrive_jax.data import simulate, store  # noqa: E402
+from cotdrive_jax.data.tasks import get_task  # noqa: E402
+from cotdrive_jax.data.windows import make_windows, split_windows  # noqa: E402
 from cotdrive_jax.io_utils import write_json  # noqa: E402
+from cotdrive_jax.text.facts import facts_from_split  # noqa: E402
+from cotdrive_jax.text.teachers import get_teacher  # noqa: E402
 
 TORCH_SETTINGS = (2, 1)  # threads, each with OMP_WAIT_POLICY=PASSIVE
 TARGET = 1.5
@@ -48,14 +53,9 @@ TARGET = 1.5
 
 # ----------------------------------------------------------------------------- texts
 def load_windows(args):
-    from cotdrive_jax.data import store
-
     if args.windows:
         arrays = store.load_split(args.windows, "test")
         return arrays, store.task_from_meta(store.load_meta(args.windows)), str(args.windows)
-    from cotdrive_jax.data import simulate
-    from cotdrive_jax.data.tasks import get_task
-    from cotdrive_jax.data.windows import make_windows, split_windows
 
     task = get_task("highway")
     table = simulate.simulate_highway(args.sim_minutes, seed=0, progress=False)
@@ -66,8 +66,6 @@ def load_windows(args):
 def teacher_texts(args, rows, notes):
     """Analytic-teacher annotations of real windows (and the teacher's own rates)."""
     try:
-        from cotdrive_jax.text.facts import facts_from_split
-        from cotdrive_jax.text.teachers import get_teacher
         get_teacher("analytic")
     except ImportError as e:  # the teacher is another part of the package
         notes.append(f"analytic teacher unavailable ({e}); synthetic sentences encoded")
@@ -126,6 +124,7 @@ def compile_times(enc, lengths: list[int], batch: int) -> dict[int, float]:
 
 
 def flax_section(texts, args):
+    # why: the encoder loads JAX (the torch side's process never imports it)
     from cotdrive_jax.text.encoder import load_text_encoder
 
     res = {}
@@ -150,6 +149,7 @@ def flax_section(texts, args):
 # ------------------------------------------------------------------------------ torch
 def torch_worker(payload: Path, out: Path) -> None:
     """Runs in a subprocess whose OMP_* environment was set before torch was imported."""
+    # why: torch loads only in the torch side's process (never beside JAX)
     import torch
     from transformers import AutoTokenizer, BertModel
 
@@ -211,6 +211,7 @@ def main(argv=None):
     if args.torch_worker:
         return torch_worker(*args.torch_worker)
 
+    # why: the encoder loads JAX (the torch side's process never imports it)
     from cotdrive_jax.text.encoder import shipped_model_dir
 
     rows, notes = [], []
@@ -267,6 +268,7 @@ def main(argv=None):
     rows.append(("bf16 features: worst 1 - cosine similarity to fp32", float(1 - cos.min()) * 1e6,
                  "x 1e-6", None))
 
+    # why: JAX loads only where it runs (the torch side's process never imports it)
     import jax
 
     result = {

@@ -34,7 +34,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cotdrive_jax.dtypes import resolve_dtype  # noqa: E402
 from cotdrive_jax.io_utils import write_json  # noqa: E402
+from cotdrive_jax.text.agreement import spread_indices  # noqa: E402
+from cotdrive_jax.text.jsonl import iter_jsonl  # noqa: E402
 
 FULL_HIGHD_WINDOWS = 6_000_000
 PAPER_SCENES = 6_606
@@ -62,6 +65,7 @@ def _machine_busy() -> float:
 
 
 def _our_cpu() -> float:
+    # why: POSIX-only, read where the peak is reported
     import resource
 
     s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
@@ -90,6 +94,7 @@ class Stage:
 
 
 def teacher_rates(windows: Path, work: Path) -> dict:
+    # why: build_dataset loads JAX (text.features); only this step
     from cotdrive_jax.text.build_dataset import build_text_dataset
 
     out = {}
@@ -112,8 +117,6 @@ def teacher_rates(windows: Path, work: Path) -> dict:
 
 def dedup_stats(dataset: Path) -> tuple[dict, list[str]]:
     """Distinct annotation texts per split and overall, and the distinct texts."""
-    from cotdrive_jax.text.jsonl import iter_jsonl
-
     seen: dict[str, None] = {}
     per = {}
     for split in ("train", "val", "test"):
@@ -141,6 +144,7 @@ def _warm_subset(texts: list[str], k: int = 128) -> list[str]:
 def _encode_worker(args) -> None:
     texts, dtype, barrier, queue = args
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    # why: the encoder loads JAX (the torch side's process never imports it)
     from cotdrive_jax.text.encoder import load_text_encoder
 
     enc = load_text_encoder(None, pool="max", dtype=dtype)
@@ -241,8 +245,6 @@ def main(argv=None) -> None:
         print(table(raw["extrapolated"]))
         write_json(args.out, raw)
         return
-    from cotdrive_jax.dtypes import resolve_dtype
-    from cotdrive_jax.text.agreement import spread_indices
 
     before = load_snapshot()
     print(f"load before: {before}", flush=True)

@@ -30,6 +30,7 @@ run.sh's timeout leaves what it had measured; `report` marks the stages that did
 rebuilds the rows and prints them beside the GPU targets. Exit status 3: no GPU visible.
 """
 
+
 from __future__ import annotations
 
 import argparse
@@ -40,24 +41,35 @@ import sys
 import time
 import traceback
 import types
+from importlib import metadata
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-for p in (ROOT / "bench", ROOT):  # bench/common.py, bench/forecaster.py, ...; the package
+for p in (ROOT / "bench", ROOT):  # bench/common.py, bench/forecaster_job.py, ...; the package
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
+import common  # noqa: E402
+from device_models import MODELS, minilm_folder, smollm2_skeleton  # noqa: E402
+from device_results import (  # noqa: E402
+    DTYPES,
+    INFER_PAPER,
+    INFER_TARGET_MS,
+    NO_GPU,
+    STAGES,
+    STUDENT_PAPER,
+    STUDENT_TARGET_MS,
+    load,
+    update,
+)
+
 from cotdrive_jax.io_utils import atomic_dir, write_json  # noqa: E402
 
-STAGES = ("forecaster", "text_encoder", "student")
-DTYPES = ("float32", "bfloat16")
-TAG = {"float32": "fp32", "bfloat16": "bf16"}
-NO_GPU = 3  # exit status: no GPU visible (run.sh stops there)
-# GPU targets (issue 18) and the paper's numbers, in the units of the rows (ms).
-INFER_TARGET_MS, INFER_PAPER = 20.0, "290 ms on an A40"
-STUDENT_TARGET_MS, STUDENT_PAPER = 170.0, "170 ms for 16 scenes"
-MODELS = Path(os.environ.get("COTDRIVE_DEVICE_MODELS") or HERE / "wheels" / "models")
+# The bench's pieces: device_results.py (the JSON and its rows), device_models.py (the
+# two models' folders), device_stages.py (the stages; imported in stage processes only).
+# The tests reach STAGES and minilm_folder through this module.
+__all__ = ["STAGES", "main", "minilm_folder"]
 
 # Sizes: the GPU run, and the CPU smoke run of the same code (tiny models, few steps).
 SIZES = {
@@ -68,93 +80,14 @@ SIZES = {
               "text_batch": 8, "text_repeats": 1, "annotations": 2, "ann_tokens": 4,
               "lm_repeats": 1},
 }
-# The smoke run's forecaster: configs' `:tiny` less the parts whose CPU compile takes longest
-# (the ensemble's members, the LSTM decoder, the interaction encoder); the model's own tests
-# cover those, this run covers the bench's code.
-SMOKE_FORECASTER = dict(ensemble="0", decoder="mlp", use_interaction=False, cross="mlp")
-SMOKE_BUCKETS = (256,)  # one text-encoder compile instead of one per 16-token length
-TINY_ENCODER = dict(num_layers=1, hidden_size=32, num_heads=2, intermediate_size=64)
-TINY_LM = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-               num_attention_heads=4, num_key_value_heads=2, head_dim=8)
 
 
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-# ------------------------------------------------------------------------------ JSON
-def load(out: Path) -> dict:
-    return json.loads(out.read_text()) if out.is_file() else {}
-
-
-def update(out: Path, **sections) -> dict:
-    """Merge `sections` into the result file, rebuild its rows, write it atomically."""
-    d = load(out)
-    for key, value in sections.items():
-        if key == "stage":  # (name, {status fields})
-            name, fields = value
-            d.setdefault("stages", {}).setdefault(name, {}).update(fields)
-        else:
-            d[key] = value
-    d["rows"] = rows(d)
-    write_json(out, d)
-    return d
-
-
-def rows(d: dict) -> list[dict]:
-    """The table: {name, value, unit, target: None (bench/readme_table's ">=" column),
-    target_max (a GPU target: at most), paper}. Only measured values appear."""
-    out = []
-
-    def add(name, value, unit, target_max=None, paper=None):
-        if isinstance(value, int | float):
-            out.append({"name": name, "value": float(value), "unit": unit, "target": None,
-                        "target_max": target_max, "paper": paper})
-
-    f = d.get("forecaster", {})
-    size = f.get("model", "")
-    for dtype in DTYPES:
-        m = f.get(dtype) or {}
-        tag = f"{TAG[dtype]}, {size}" if size else TAG[dtype]
-        add(f"forecaster train, batch {f.get('train_batch', 64)} ({tag})",
-            m.get("train_samples_s"), "samples/s")
-        add(f"forecaster inference, {f.get('infer_batches', 10)} x {f.get('infer_batch', 128)}"
-            f" windows ({tag})", _ms(m.get("infer_s")), "ms", INFER_TARGET_MS, INFER_PAPER)
-        add(f"forecaster compile, train step + forward ({tag})",
-            _sum(m.get("compile_train_s"), m.get("compile_infer_s")), "s")
-    t = d.get("text_encoder", {})
-    for dtype in DTYPES:
-        m = t.get(dtype) or {}
-        add(f"text encoder, {t.get('texts', '?')} annotations at batch {t.get('batch', '?')}, "
-            f"tokenizer included ({TAG[dtype]}, {t.get('model', '')})", m.get("texts_s"),
-            "texts/s")
-    s = d.get("student", {})
-    for dtype in DTYPES:
-        m = s.get(dtype) or {}
-        n, k = s.get("annotations", "?"), s.get("new_tokens_per_annotation", "?")
-        add(f"student, {n} annotations at batch {n}, {k} new tokens each, warm "
-            f"({TAG[dtype]}, {s.get('model', '')})", _ms(m.get("annotations_s")), "ms",
-            STUDENT_TARGET_MS if n == 16 else None, STUDENT_PAPER if n == 16 else None)
-        add(f"  of which prefill ({TAG[dtype]})", _ms(m.get("prefill_s")), "ms")
-        add(f"  compile, first call minus warm call ({TAG[dtype]})", m.get("compile_s"), "s")
-    return out
-
-
-def _ms(seconds):
-    return None if seconds is None else seconds * 1e3
-
-
-def _sum(*xs):
-    return None if any(x is None for x in xs) else sum(xs)
-
-
-# ----------------------------------------------------------------------- environment
 def stub_grain() -> None:
     """cotdrive_jax.train imports the input pipeline, which imports grain (a compiled
     wheel the GPU image lacks); the bench feeds batches itself, so where grain is
     missing a stand-in with the one base class the pipeline names at import is enough."""
     try:
-        import grain  # noqa: F401
+        import grain  # noqa: F401  # why: is the real one there? (the stand-in otherwise)
         return
     except Exception:  # missing (ImportError), or a carried wheel that does not load
         pass
@@ -165,8 +98,6 @@ def stub_grain() -> None:
 
 
 def versions() -> dict:
-    from importlib import metadata
-
     out = {}
     for name in ("jax", "jaxlib", "flax", "optax", "numpy", "transformers", "tokenizers",
                  "ml_collections", "grain"):
@@ -180,7 +111,7 @@ def versions() -> dict:
 def device_info(smoke: bool) -> dict:
     """jax's first device; exits NO_GPU with one line when a GPU run sees none (smoke:
     True for --cpu-smoke and --allow-cpu)."""
-    import jax
+    import jax  # why: after run_stage's JAX_PLATFORMS (jax reads it when imported)
 
     try:
         dev = jax.devices()[0]
@@ -198,271 +129,7 @@ def device_info(smoke: bool) -> dict:
                 else {})}}
 
 
-# ------------------------------------------------------------------------- the data
-def windows(n: int, smoke: bool):
-    """(arrays, task): `n` random-but-valid windows (the tests' fixture) with unit-norm
-    384-d text features; paper shapes (highway task) or the tests' small task."""
-    import numpy as np
-
-    from cotdrive_jax.data.tasks import get_task
-    from tests.window_fixtures import make_windows, small_task
-
-    task = small_task() if smoke else get_task("highway")
-    arrays = make_windows(task, n, seed=0, split="test")
-    feat = np.random.default_rng(0).standard_normal((n, 384)).astype(np.float32)
-    arrays["text_feat"] = feat / np.linalg.norm(feat, axis=1, keepdims=True)
-    arrays["text_valid"] = np.ones(n, bool)
-    return arrays, task
-
-
-def scene_facts(arrays, task, n: int):
-    import numpy as np
-
-    from cotdrive_jax.text.facts import facts_from_split
-
-    idx = np.unique(np.linspace(0, len(arrays["lat"]) - 1, n).round().astype(np.int64))
-    return facts_from_split(arrays, task, idx)
-
-
-# ------------------------------------------------------------------------ forecaster
-def stage_forecaster(args, size: dict, section: dict, save) -> None:
-    import tempfile
-
-    import forecaster as fb
-
-    from cotdrive_jax.data import forecast_inputs
-
-    arrays, task = windows(size["windows"], args.cpu_smoke)
-    arrays = {k: arrays[k] for k in (*forecast_inputs.MODEL_FIELDS, "text_feat", "text_valid")}
-    job_args = argparse.Namespace(steps=size["steps"], repeats=size["repeats"], ensemble="3x2",
-                                  dtypes=",".join(size["dtypes"]), torch_modes="")
-    with tempfile.TemporaryDirectory(prefix="device_forecaster_") as tmp:
-        work = Path(tmp)
-        fb.write_job(arrays, task, job_args, work)  # the CPU bench's batches and settings
-        if args.cpu_smoke:  # the configs' own tiny model (`:tiny`), same code
-            tiny_model(work / "job.json")
-        job, cfg, batches = fb.read_job(work)
-    section.update(model="tiny" if args.cpu_smoke else f"paper size, ensemble {cfg.ensemble}",
-                   train_batch=fb.TRAIN_BATCH, infer_batch=fb.INFER_BATCH,
-                   infer_batches=fb.INFER_BATCHES, steps=job["steps"], repeats=job["repeats"],
-                   config={k: cfg[k] for k in ("hidden", "heads", "interaction_layers",
-                                               "dec_hidden", "ensemble", "hist_steps",
-                                               "fut_steps", "num_agents", "text_dim")})
-    save()
-    for dtype in size["dtypes"]:
-        cfg.dtype = dtype
-        section[dtype] = forecaster_dtype(fb, cfg, job, batches)
-        log(f"forecaster {dtype}: {section[dtype]['train_samples_s']:.0f} samples/s, "
-            f"10 x 128 in {section[dtype]['infer_s'] * 1e3:.2f} ms")
-        save()
-
-
-def tiny_model(job_file: Path) -> None:
-    """Rewrite the job's model as config_common.tiny makes it (`configs/*.py:tiny`), with
-    SMOKE_FORECASTER on top."""
-    import ml_collections
-
-    from cotdrive_jax.configs import common as config_common
-
-    job = json.loads(job_file.read_text())
-    c = ml_collections.ConfigDict({"model": job["model"], "train": {}, "eval": {}})
-    config_common.tiny(c)
-    c.model.update(SMOKE_FORECASTER)
-    job["model"] = c.model.to_dict()
-    job_file.write_text(json.dumps(job, default=list))
-
-
-def forecaster_dtype(fb, cfg, job: dict, batches: dict) -> dict:
-    """bench/forecaster.jax_dtype's training and inference timings, without its CPU
-    profiles and RSS readings (the jax.profiler trace format differs on GPU)."""
-    import jax
-    from flax import nnx
-
-    from cotdrive_jax import sharding
-
-    graphdef, _, state, step, tb, mesh = fb.jax_train_setup(cfg, job, batches)
-    rng = jax.random.key(0)
-    c0 = time.perf_counter()
-    compiled = step.lower(state, tb[0], rng).compile()
-    compile_train = time.perf_counter() - c0
-    state, first_loss, train_s, train_times = fb.time_train_steps(compiled, state, tb, rng,
-                                                                  job["repeats"])
-
-    @jax.jit
-    def forward(p, r, batch):
-        return nnx.merge(graphdef, p, r)(batch)
-
-    ib = [sharding.shard_batch(b, mesh) for b in batches["infer"]]
-    p, r = state["params"], state["rest"]
-    c0 = time.perf_counter()
-    fcomp = forward.lower(p, r, ib[0]).compile()
-    compile_infer = time.perf_counter() - c0
-    jax.block_until_ready(fcomp(p, r, ib[0]))
-
-    def run_infer():
-        for b in ib:
-            o = fcomp(p, r, b)
-        jax.block_until_ready(o)
-
-    run_infer()
-    infer_s, infer_times = fb.timed(run_infer, job["repeats"])
-    return {"train_samples_s": len(tb) * fb.TRAIN_BATCH / train_s, "train_times": train_times,
-            "infer_s": infer_s, "infer_times": infer_times, "first_loss": first_loss,
-            "compile_train_s": compile_train, "compile_infer_s": compile_infer}
-
-
-# ---------------------------------------------------------------------- text encoder
-def minilm_folder() -> Path:
-    """Config + tokenizer of MiniLM-L6: the carried copy, else the shipped package's."""
-    from cotdrive_jax.text.encoder import shipped_model_dir
-
-    carried = MODELS / "minilm"
-    if (carried / "config.json").is_file():
-        return carried
-    try:
-        return shipped_model_dir()
-    except FileNotFoundError as e:
-        raise SystemExit(f"device_bench: no MiniLM config/tokenizer ({carried} is missing and "
-                         f"{e}); run bench/device/run.sh --prepare where it is installed") from e
-
-
-def stage_text_encoder(args, size: dict, section: dict, save) -> None:
-    import dataclasses
-
-    import numpy as np
-    import text_encoder as tb
-
-    from cotdrive_jax.text import encoder as enc_lib
-    from cotdrive_jax.text.hf_weights import read_config
-    from cotdrive_jax.text.teachers import get_teacher
-
-    arrays, task = windows(max(size["texts"], 64), args.cpu_smoke)
-    facts = scene_facts(arrays, task, size["texts"])
-    teacher = get_teacher("analytic")
-    texts = [r.annotation for _, r in sorted(teacher.annotate_many(facts, cot=True),
-                                              key=lambda x: x[0])]
-    folder = minilm_folder()
-    cfg = read_config(folder)
-    if args.cpu_smoke:
-        cfg = dataclasses.replace(cfg, **TINY_ENCODER)
-    model = enc_lib.build_encoder(cfg)  # random weights of the real shapes
-    section.update(model=("tiny, " if args.cpu_smoke else "") + "MiniLM-L6 config, random "
-                   "weights", folder=str(folder), texts=len(texts), batch=size["text_batch"],
-                   repeats=size["text_repeats"])
-    save()
-    for dtype in size["dtypes"]:
-        buckets = SMOKE_BUCKETS if args.cpu_smoke else enc_lib.DEFAULT_BUCKETS
-        enc = enc_lib.TextEncoder(model, enc_lib.load_tokenizer(folder),
-                                  model_id=f"random:{folder.name}", dtype=dtype,
-                                  max_length=enc_lib._tokenizer_max_length(folder),
-                                  buckets=buckets)
-        lengths = [len(s) for s in enc.tokenize(texts)]
-        compiled = tb.compile_times(enc, lengths, size["text_batch"])
-        rate = tb.rate(lambda e=enc: e.encode(texts, batch_size=size["text_batch"]),
-                       len(texts), size["text_repeats"])
-        section["mean_tokens"] = float(np.mean(lengths))
-        section[dtype] = {"texts_s": rate, "compile_s": {str(k): v for k, v in compiled.items()}}
-        log(f"text encoder {dtype}: {rate:.0f} texts/s")
-        save()
-
-
-# --------------------------------------------------------------------------- student
-def smollm2_folder(smoke: bool) -> Path | None:
-    """Config + tokenizer of the shipped SmolLM2: the carried skeleton, else one built
-    from the installed GGUF (the smoke run falls back to None: MiniLM's tokenizer)."""
-    carried = MODELS / "smollm2"
-    if (carried / "config.json").is_file():
-        return carried
-    if smoke:
-        return None
-    from cotdrive_jax.lm.gguf import cache_root
-
-    try:
-        return smollm2_skeleton(cache_root() / "device-bench-smollm2")
-    except FileNotFoundError as e:
-        raise SystemExit(f"device_bench: no SmolLM2 config/tokenizer ({carried} is missing and "
-                         f"{e}); run bench/device/run.sh --prepare where it is installed") from e
-
-
-def smollm2_skeleton(dest: Path) -> Path:
-    """`dest`: config.json, generation_config.json and the tokenizer of the shipped GGUF
-    (read from its metadata; no weights). Kept when it is already there."""
-    from cotdrive_jax.lm import gguf as lmgguf
-
-    path = lmgguf.shipped_smollm2_gguf()
-    stamp = {"source": path.name, "bytes": path.stat().st_size}
-    if (dest / "skeleton.json").is_file() and json.loads(
-            (dest / "skeleton.json").read_text()).get("bytes") == stamp["bytes"]:
-        return dest
-    _, config = lmgguf.read_metadata(lmgguf._open(path), path)
-    with atomic_dir(dest) as tmp:
-        write_json(tmp / "config.json", config)
-        write_json(tmp / "generation_config.json", {
-            k: config[k] for k in ("bos_token_id", "eos_token_id", "pad_token_id")})
-        lmgguf._save_tokenizer(path, tmp)
-        write_json(tmp / "skeleton.json", {**stamp, "note": "config and tokenizer only; "
-                                           "bench/device builds random weights of this shape"})
-    return dest
-
-
-def stage_student(args, size: dict, section: dict, save) -> None:
-    import numpy as np
-    from flax import nnx
-
-    from cotdrive_jax.lm.config import LMConfig
-    from cotdrive_jax.lm.generate import Generator
-    from cotdrive_jax.lm.model import build_model
-    from cotdrive_jax.lm.tokenizer import load_tokenizer, prompt_ids
-    from cotdrive_jax.text.dialogue import student_prompt
-
-    folder = smollm2_folder(args.cpu_smoke)
-    tok_folder = folder or minilm_folder()
-    tok = load_tokenizer(tok_folder)
-    if args.cpu_smoke:  # a tiny llama over whichever tokenizer is at hand
-        cfg = LMConfig.from_hf({"model_type": "llama", "vocab_size": len(tok),
-                                "max_position_embeddings": 4096, "rms_norm_eps": 1e-5,
-                                "tie_word_embeddings": True, **TINY_LM})
-        name = f"tiny llama, {tok_folder.parent.name}/{tok_folder.name} tokenizer"
-    else:
-        cfg = LMConfig.from_folder(folder)
-        name = f"SmolLM2-135M config ({cfg.num_layers} layers x {cfg.hidden_size}), random weights"
-    arrays, task = windows(64, args.cpu_smoke)
-    n = size["annotations"]
-    ids = [prompt_ids(tok, student_prompt(f)) for f in scene_facts(arrays, task, n)]
-    lengths = [len(p) for p in ids]
-    section.update(model=name, folder=str(tok_folder), annotations=len(ids),
-                   new_tokens_per_annotation=size["ann_tokens"], eos="off (every row makes "
-                   "new_tokens_per_annotation tokens)", prompt_tokens_mean=float(np.mean(lengths)),
-                   prompt_tokens_max=int(max(lengths)), repeats=size["lm_repeats"])
-    save()
-    # bf16 first: the annotating dtype on a GPU ("auto"); fp32 after it if time is left
-    for dtype in sorted(size["dtypes"], key=lambda d: d != "bfloat16"):
-        model = build_model(cfg, rngs=nnx.Rngs(0), dtype=dtype)
-        pad = tok.pad_token_id if tok.pad_token_id is not None else 0
-        gen = Generator(model, pad_id=pad, eos_ids=(), dtype=dtype, batch_size=len(ids))
-        t = time.perf_counter()
-        gen.generate(ids, max_new_tokens=size["ann_tokens"])  # compiles prefill + decode
-        cold = time.perf_counter() - t
-        times, prefill = [], []
-        for _ in range(size["lm_repeats"]):
-            t = time.perf_counter()
-            out = gen.generate(ids, max_new_tokens=size["ann_tokens"])
-            times.append(time.perf_counter() - t)
-            prefill.append(gen.stats["prefill_s"])
-        warm = float(np.median(times))
-        section[dtype] = {"annotations_s": warm, "times": times,
-                          "prefill_s": float(np.median(prefill)), "compile_s": cold - warm,
-                          "new_tokens": int(sum(map(len, out))),
-                          "annotations_per_s": len(ids) / warm}
-        log(f"student {dtype}: {len(ids)} annotations in {warm * 1e3:.1f} ms warm, "
-            f"{cold:.1f} s cold")
-        save()
-
-
-# ------------------------------------------------------------------- init / report
 def cmd_init(args) -> None:
-    import common
-
     write_json(args.out, {
         "benchmark": "device", "mode": "cpu-smoke" if args.cpu_smoke else "gpu",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": common.machine(),
@@ -519,7 +186,7 @@ def cmd_report(args) -> int:
 
 def cmd_prepare(args) -> None:
     """Config + tokenizer folders of the two models for the carried folder (no weights)."""
-    from cotdrive_jax.text.encoder import shipped_model_dir
+    from cotdrive_jax.text.encoder import shipped_model_dir  # why: as device_models' (JAX)
 
     src = shipped_model_dir()
     with atomic_dir(args.models / "minilm") as tmp:
@@ -532,7 +199,6 @@ def cmd_prepare(args) -> None:
         print(f"{args.models / sub}: {', '.join(files)}")
 
 
-# ---------------------------------------------------------------------------- main
 def run_stage(args) -> None:
     smoke = args.cpu_smoke
     size = dict(SIZES["smoke" if smoke else "gpu"])
@@ -555,8 +221,13 @@ def run_stage(args) -> None:
         update(args.out, **{name: section},
                stage=(name, {"seconds": round(time.perf_counter() - t0, 2)}))
 
-    fn = {"forecaster": stage_forecaster, "text_encoder": stage_text_encoder,
-          "student": stage_student}[name]
+    # why: the stages import JAX and the package; only now, with JAX_PLATFORMS and the
+    # grain stand-in in place
+    import device_stages
+
+    fn = {"forecaster": device_stages.stage_forecaster,
+          "text_encoder": device_stages.stage_text_encoder,
+          "student": device_stages.stage_student}[name]
     try:
         fn(args, size, section, save)
     except BaseException as e:
