@@ -35,7 +35,6 @@ import pandas as pd
 
 from cotdrive_jax.data import labels as L
 from cotdrive_jax.data.tracks import AgentType, wrap_angle
-from tests.fixtures import have_sumo  # noqa: F401 (the tests call H.have_sumo)
 
 RATE_HZ = 2.0
 SLOW_MPS = 2.0  # the column is random below this speed

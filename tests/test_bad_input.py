@@ -368,7 +368,7 @@ def test_commonroad_empty_and_truncated_files(tmp_path):
 
 
 def _mat(tmp_path):
-    from tests.test_cslstm_mat import synthetic_table
+    from tests.track_builders import synthetic_table
 
     C.export_cslstm_mat(synthetic_table(), tmp_path / "mat", seed=0)
     return tmp_path / "mat"

@@ -17,40 +17,9 @@ from cotdrive_jax.data.splits import assign_splits
 from cotdrive_jax.data.tasks import SPLITS
 from cotdrive_jax.data.tracks import TrackError, TrackTable, from_partial
 from tests import fixtures as F
+from tests.track_builders import synthetic_table
 
 FT = 0.3048
-
-
-def synthetic_table(*, agent_offset: int = 0, recording: int = 1) -> TrackTable:
-    """A 10 Hz three-lane platoon with lane changes both ways and a braking vehicle."""
-    rng = np.random.default_rng(0)
-    cols = {k: [] for k in ("recording", "agent", "frame", "x", "y", "lane")}
-    specs = []  # (lane path, start frame, n, y0 ft, speed ft/s, brake)
-    for i in range(14):
-        lane = 1 + i % 3
-        path = [lane]
-        if i in (2, 7):
-            path = [lane, lane - 1 if lane > 1 else lane + 1]
-        if i == 9:
-            path = [lane, lane + 1 if lane < 3 else lane - 1]
-        specs.append((path, 10 + 4 * i, 110 + 3 * (i % 4), 25.0 * i, 55.0 + i, i == 4))
-    for i, (path, start, n, y0, v, brake) in enumerate(specs):
-        k = np.arange(n)
-        speed = np.full(n, v)
-        if brake:
-            speed = np.where(k > 50, v * 0.4, v)
-        ly = y0 + np.cumsum(speed) / 10.0
-        lane = np.where(k < n // 2, path[0], path[-1])
-        lx = 12.0 * (lane - 0.5) + rng.normal(0, 0.1, n)
-        cols["recording"].append(np.full(n, recording))
-        cols["agent"].append(np.full(n, i + 1 + agent_offset))
-        cols["frame"].append(start + k)
-        cols["x"].append(ly * FT)
-        cols["y"].append(-lx * FT)
-        cols["lane"].append(lane)
-    c = {k: np.concatenate(v) for k, v in cols.items()}
-    c["lane_sign"] = np.ones(len(c["agent"]), np.int8)
-    return from_partial(c, {"source": "synthetic", "frame_rate": 10.0})
 
 
 def _matlab_round(v: float) -> float:

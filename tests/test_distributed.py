@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.test_train import CONFIG, REPO, compile_cache, make_data, rows  # noqa: F401
+from tests.train_fixtures import CONFIG, REPO, rows
 
 DEADLINE_S = 420  # the whole test: ~160 CPU-s; 85-90 s on 2 idle cores, 3 min at load 5
 RTOL, ATOL = 1e-5, 1e-6
@@ -148,8 +148,8 @@ def assert_rows_match(two: dict[int, dict], one: dict[int, dict], what: str) -> 
                                        err_msg=f"{what} step {step} {k}")
 
 
-def test_two_processes_match_one(tmp_path, compile_cache):  # noqa: F811
-    data = make_data(tmp_path / "data")
+def test_two_processes_match_one(tmp_path, train_data, compile_cache):
+    data = train_data
     procs = Procs(tmp_path, time.monotonic() + DEADLINE_S)
     t0 = time.monotonic()
     try:

@@ -1,4 +1,8 @@
-"""The evaluation CLI: table next to constant velocity, JSON, PNGs."""
+"""The evaluation CLI: table next to constant velocity, JSON, PNGs.
+
+On the session's one-epoch tiny run (the tiny_trained fixture of tests/conftest.py): the
+tests here write under its workdir/eval only.
+"""
 
 from __future__ import annotations
 
@@ -7,24 +11,13 @@ import json
 import numpy as np
 import pytest
 
-from tests.test_train import COUNTS, compile_cache, make_data, tiny_config  # noqa: F401
+from tests.train_fixtures import COUNTS
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory, compile_cache):  # noqa: F811
-    from cotdrive_jax.train import train_and_evaluate
-
-    root = tmp_path_factory.mktemp("eval")
-    data = make_data(root / "data")
-    work = root / "work"
-    train_and_evaluate(tiny_config(data, **{"train.epochs": 1}), work)
-    return data, work
-
-
-def test_evaluate_cli_table_json_png(trained, capsys):
+def test_evaluate_cli_table_json_png(tiny_trained, capsys):
     from cotdrive_jax import evaluate
 
-    data, work = trained
+    data, work = tiny_trained
     evaluate.main(["--workdir", str(work), "--figures", "2"])
     out = capsys.readouterr().out
     assert "| CoT-Drive (ours)" in out and "| constant velocity" in out
@@ -38,13 +31,13 @@ def test_evaluate_cli_table_json_png(trained, capsys):
     assert len(pngs) == 2 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
 
 
-def test_constant_velocity_through_the_same_metrics(trained):
+def test_constant_velocity_through_the_same_metrics(tiny_trained):
     from cotdrive_jax import evaluate
     from cotdrive_jax.baselines import constant_velocity
     from cotdrive_jax.data import forecast_inputs
     from cotdrive_jax.metrics import ForecastMetrics
 
-    data, work = trained
+    data, work = tiny_trained
     report = evaluate.evaluate(work, "val", which="latest", figures=0, print_table=False)
     assert report["checkpoint"] == "latest"
     arr = forecast_inputs.forecast_arrays(data / "windows", data / "text", "val")
@@ -65,12 +58,12 @@ def test_evaluate_needs_a_trained_workdir(tmp_path):
         evaluate.main(["--workdir", str(tmp_path)])
 
 
-def test_text_sources_share_the_windows_every_source_annotates(trained, tmp_path):
+def test_text_sources_share_the_windows_every_source_annotates(tiny_trained, tmp_path):
     import shutil
 
     from cotdrive_jax import evaluate
 
-    data, work = trained
+    data, work = tiny_trained
     partial = tmp_path / "partial"
     shutil.copytree(data / "text", partial)
     (table,) = (partial / "features").glob("*/test.npy")

@@ -29,7 +29,7 @@ from flax import nnx  # noqa: E402
 from cotdrive_jax.export import convert, torch_loss  # noqa: E402
 from cotdrive_jax.export import torch_model as tm  # noqa: E402
 from cotdrive_jax.model import ENSEMBLES, Forecaster, config  # noqa: E402
-from tests.test_model_fixtures import make_batch, tiny_config  # noqa: E402
+from tests.model_fixtures import make_batch, tiny_config  # noqa: E402
 
 ATOL, RTOL = 1e-5, 1e-6
 FAST = {"xla_backend_optimization_level": 0}
@@ -269,8 +269,8 @@ def workdir(tmp_path_factory):
     from cotdrive_jax import train
     from cotdrive_jax.checkpoint import RunCheckpoints
     from cotdrive_jax.data import forecast_inputs
-    from tests.test_train import TEXT_DIM, make_data
-    from tests.test_train import tiny_config as train_config
+    from tests.train_fixtures import TEXT_DIM, make_data
+    from tests.train_fixtures import tiny_config as train_config
 
     root = tmp_path_factory.mktemp("export")
     data = make_data(root / "data")

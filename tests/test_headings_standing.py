@@ -29,8 +29,6 @@ from tests import heading_fixtures as H
 from tests.track_builders import straight_track, table_of
 
 URBAN = get_task("urban")
-needs_sumo = pytest.mark.skipif(not H.have_sumo(), reason="SUMO not installed "
-                                "(pip install eclipse-sumo libsumo)")
 
 
 def _deg(a):
@@ -210,7 +208,7 @@ def test_faulty_column_and_jitter_at_ten_hertz(tmp_path):
                frame_p50_deg=p50, column=mode == "auto")
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_faulty_column_and_jitter_sumo_crossing(tmp_path):
     truth = H.faulty_apollo(tmp_path / "f.txt", sumo=True, minutes=2.0, seed=3)

@@ -11,7 +11,7 @@ import pytest
 from flax import nnx
 
 from cotdrive_jax.model import ENSEMBLES, Forecaster, num_members, parse_ensemble
-from tests.test_model_fixtures import B, T, make_batch, param_paths, tiny_config
+from tests.model_fixtures import B, T, make_batch, param_paths, tiny_config
 
 
 def _top(paths, prefix):

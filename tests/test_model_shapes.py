@@ -14,7 +14,7 @@ from flax import nnx
 
 from cotdrive_jax.model import Forecaster, text_inputs, with_text
 from cotdrive_jax.model.inputs import agent_inputs, cv_anchor
-from tests.test_model_fixtures import A, B, D, H, T, build, make_batch, tiny_config
+from tests.model_fixtures import A, B, D, H, T, build, make_batch, tiny_config
 
 
 def _loss(out):

@@ -36,10 +36,6 @@ HIGHD_RECORDING_META = (
 ).split(",")
 
 
-needs_sumo = pytest.mark.skipif(not have_sumo(), reason="SUMO not installed "
-                                "(pip install eclipse-sumo libsumo)")
-
-
 def _files(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
@@ -68,7 +64,7 @@ def urban_runs(tmp_path_factory):
     return root
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_highway_same_seed_same_bytes(highway_runs):
     root, _ = highway_runs
@@ -135,7 +131,7 @@ def _check_highd_common(d: Path, tracks, meta, rec):
     return info
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_highway_files_are_highd(highway_runs):
     root, tables = highway_runs
@@ -169,7 +165,7 @@ def test_highway_files_are_highd(highway_runs):
     assert t.meta["carriageways"][2]["lane_ids"] == [10, 9, 8, 7]
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_highway_one_direction_is_the_old_scene(highway_runs):
     root, tables = highway_runs
@@ -199,7 +195,7 @@ def _moves(t):
     return np.sign(np.diff(t["lane"].astype(int)) * t["lane_sign"][1:])[same]
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_highway_read_back_with_highd_reader(highway_runs):
     root, tables = highway_runs
@@ -236,7 +232,7 @@ def test_highway_read_back_with_highd_reader(highway_runs):
     assert (_moves(got) == _moves(sim)).all()
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_highway_without_ramp_four_lanes(tmp_path):
     t = S.run_highway(tmp_path / "h", 0.3, 1, lanes=4, on_ramp=False, warmup_s=60.0,
@@ -251,7 +247,7 @@ def test_highway_without_ramp_four_lanes(tmp_path):
     assert t.meta["lane_markings"][1] == [0.0, -3.5, -7.0, -10.5, -14.0]
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_urban_same_seed_same_bytes_and_apolloscape(urban_runs):
     a, b, c = (_files(urban_runs / n) for n in "abc")
@@ -274,7 +270,7 @@ def test_urban_same_seed_same_bytes_and_apolloscape(urban_runs):
     assert "sumo/urban.con.xml" in info["files"]
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_urban_read_back_with_apolloscape_reader(urban_runs):
     t = read_apolloscape(urban_runs / "a" / "01_urban.txt")
@@ -282,7 +278,7 @@ def test_urban_read_back_with_apolloscape_reader(urban_runs):
     assert {int(AgentType.CAR), int(AgentType.PEDESTRIAN), int(AgentType.BICYCLE)} <= kinds
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 4])
 def test_urban_traffic_keeps_flowing_and_turning(seed):
@@ -395,7 +391,7 @@ def test_sumo_not_found_error(monkeypatch, tmp_path):
         sc.find_binary("sumo")
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_crash_mid_write_leaves_no_output(monkeypatch, tmp_path):
     real = W._to_csv

@@ -16,7 +16,6 @@ from cotdrive_jax.data.readers.highd import read_highd
 from cotdrive_jax.data.tasks import LATERAL, get_task
 from cotdrive_jax.data.tracks import AgentType, TrackTable
 from cotdrive_jax.data.windows import make_windows
-from tests.test_simulate import needs_sumo
 
 NEIGHBOUR_COLUMNS = ("precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
                      "leftFollowingId", "rightPrecedingId", "rightAlongsideId",
@@ -45,7 +44,7 @@ def windows(scene):
 # --------------------------------------------------------------------------- files
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_both_directions_populated(scene):
     counts = scene["meta"]["drivingDirection"].value_counts().to_dict()
@@ -67,7 +66,7 @@ def test_both_directions_populated(scene):
         assert (lanes.first() == acc_lane).sum() >= 2, d  # entered on the acceleration lane
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_image_conventions_per_direction(scene):
     """highD's image frame: y down, direction 1 above travelling -x, direction 2 below
@@ -110,7 +109,7 @@ def test_image_conventions_per_direction(scene):
         assert len(q) > 50 and (q["laneId_n"] - q["laneId"] == dl).all(), (col, d)
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_sumo_network_has_the_opposite_carriageway(tmp_path):
     """The westbound edges in SUMO's own terms (netconvert's lane shapes): travel -x,
@@ -132,7 +131,7 @@ def test_sumo_network_has_the_opposite_carriageway(tmp_path):
 # --------------------------------------------------------------------------- reader
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_reader_normalises_both_directions_to_plus_x(scene):
     got = scene["got"]
@@ -160,7 +159,7 @@ def test_reader_normalises_both_directions_to_plus_x(scene):
     assert sim.meta["lane_markings"] == got.meta["lane_markings"]
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_lane_changes_to_the_drivers_left_move_left_on_both_carriageways(scene):
     """Where a track's lane changes, (new - old) * lane_sign < 0 ("left") exactly when it
@@ -190,7 +189,7 @@ def _directions(table, w):
     return direction, np.array([direction[int(a)] for a in w["agent_id"]])
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 @pytest.mark.parametrize("source", ["got", "sim"])
 def test_window_labels_agree_with_geometry_in_both_directions(scene, windows, source):
@@ -213,7 +212,7 @@ def test_window_labels_agree_with_geometry_in_both_directions(scene, windows, so
         assert (dx[(lat == "right") & moved] > 0).mean() > 0.75, d
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 @pytest.mark.parametrize("source", ["got", "sim"])
 def test_no_window_has_a_neighbour_from_the_other_carriageway(scene, windows, source):
@@ -230,7 +229,7 @@ def test_no_window_has_a_neighbour_from_the_other_carriageway(scene, windows, so
 # --------------------------------------------------------------------------- options
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_cli_opposite_carriageway_of_its_own(tmp_path):
     out = tmp_path / "h"
@@ -256,7 +255,7 @@ def test_cli_opposite_carriageway_of_its_own(tmp_path):
     assert got.meta["lane_markings"][1]["upper"] == upper
 
 
-@needs_sumo
+@pytest.mark.sumo
 @pytest.mark.slow
 def test_cli_one_direction(tmp_path):
     out = tmp_path / "h"

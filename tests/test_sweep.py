@@ -6,7 +6,7 @@ import json
 import subprocess
 import sys
 
-from tests.test_train import CONFIG, REPO, child_env, compile_cache, make_data  # noqa: F401
+from tests.train_fixtures import CONFIG, REPO, child_env
 
 TWO_SEEDS = """
 import importlib.util
@@ -26,8 +26,8 @@ def sweep(add):
 """
 
 
-def test_sweep_runs_two_tiny_runs(tmp_path, compile_cache):  # noqa: F811
-    data = make_data(tmp_path / "data")
+def test_sweep_runs_two_tiny_runs(tmp_path, train_data, compile_cache):
+    data = train_data
     listing = subprocess.run([sys.executable, "launch/sweep.py", "--config", f"{CONFIG}:tiny",
                               "--workdir", str(tmp_path / "sw"), "--list"],
                              capture_output=True, text=True, cwd=REPO, timeout=60)

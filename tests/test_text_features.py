@@ -131,7 +131,7 @@ def test_several_encoders_need_a_slug(tmp_path):
 def test_cli_with_a_real_encoder(tmp_path, capsys):
     pytest.importorskip("torch")
     from cotdrive_jax.text.encoder import load_text_encoder
-    from tests.test_text_encoder import make_tiny_bert
+    from tests.bert_fixtures import make_tiny_bert
 
     folder = make_tiny_bert(tmp_path / "enc")
     data = tmp_path / "data"

@@ -216,7 +216,7 @@ def test_cli_workers_with_a_real_encoder(windows, tmp_path, capsys):
     processes (a tiny random BERT), the same features as one process."""
     pytest.importorskip("torch")
     from cotdrive_jax.text.encoder import load_text_encoder
-    from tests.test_text_encoder import make_tiny_bert
+    from tests.bert_fixtures import make_tiny_bert
 
     folder = make_tiny_bert(tmp_path / "enc")
     out = tmp_path / "text"

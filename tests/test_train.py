@@ -1,8 +1,9 @@
 """Training: overfitting, determinism, NaN stop, kill -9 and resume, data joining.
 
-Tiny configs on small generated windows; text features are random arrays in the layout
-text.features.load_features reads. Compiled programs are shared between tests (and their
-subprocesses) through jax's persistent compilation cache in a temporary folder.
+Tiny configs on small generated windows (tests/train_fixtures.py); text features are
+random arrays in the layout text.features.load_features reads. Compiled programs are shared
+between tests (and their subprocesses) through jax's persistent compilation cache in a
+temporary folder (the compile_cache fixture of tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -19,96 +20,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.window_fixtures import small_task, write_prepared
-
-REPO = Path(__file__).resolve().parents[1]
-CONFIG = REPO / "configs" / "sumo_highway.py"
-TEXT_DIM = 8
-COUNTS = {"train": 32, "val": 12, "test": 12}
-
-
-def make_data(root: Path, counts=None, *, seed: int = 0, missing_text: int = 2) -> Path:
-    """Prepared windows in root/windows and random text features in root/text (the last
-    `missing_text` rows of each split absent, one NaN row: unannotated windows)."""
-    counts = counts or COUNTS
-    task = small_task("highway", hist_steps=6, fut_steps=10)  # 5 Hz: horizons 1 s and 2 s
-    write_prepared(root / "windows", task, counts, seed=seed)
-    feats = root / "text" / "features" / "fake-encoder-max"
-    feats.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    for split, n in counts.items():
-        table = rng.normal(size=(n - missing_text, TEXT_DIM)).astype(np.float32)
-        table[1] = np.nan
-        np.save(feats / f"{split}.npy", table)
-    return root
-
-
-def tiny_config(data: Path, **overrides):
-    from cotdrive_jax.train import load_config
-
-    c = load_config(f"{CONFIG}:tiny")
-    c.data.windows = str(data / "windows")
-    c.data.text = str(data / "text")
-    for key, value in overrides.items():
-        node = c
-        *path, last = key.split(".")
-        for p in path:
-            node = node[p]
-        node[last] = value
-    return c
-
-
-_CACHE: list[Path] = []  # one folder for every module that imports the fixture
-
-
-@pytest.fixture(scope="session")
-def compile_cache(tmp_path_factory):
-    """A persistent jax compilation cache for this session (and its subprocesses)."""
-    import jax
-
-    if _CACHE:
-        return _CACHE[0]
-    path = tmp_path_factory.mktemp("jax_cache")
-    _CACHE.append(path)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    try:  # jax decides once per process whether to use the cache: ask it again
-        from jax._src import compilation_cache
-
-        compilation_cache.reset_cache()
-    except (ImportError, AttributeError):
-        pass
-    return path
-
-
-@pytest.fixture(scope="session")
-def data(tmp_path_factory):
-    return make_data(tmp_path_factory.mktemp("train_data"))
-
-
-def child_env(cache: Path, devices: int = 1) -> dict:
-    env = dict(os.environ)
-    env.update(JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONPATH=str(REPO))
-    if devices > 1:  # (flags are part of the cache key: 1 device shares this process's)
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                            f" --xla_force_host_platform_device_count={devices}").strip()
-    return env
-
-
-def rows(workdir: Path, split: str | None = None) -> list[dict]:
-    from cotdrive_jax.train import MetricsLog
-
-    out = MetricsLog.read(Path(workdir) / "metrics.jsonl")
-    return [r for r in out if split is None or r["split"] == split]
+from tests.train_fixtures import (
+    CONFIG,
+    COUNTS,
+    REPO,
+    TEXT_DIM,
+    child_env,
+    make_data,
+    rows,
+    tiny_config,
+)
 
 
 # ------------------------------------------------------------------------ data joining
-def test_forecast_arrays_join_text(data):
+def test_forecast_arrays_join_text(train_data):
     from cotdrive_jax.data import forecast_inputs
 
+    data = train_data
     arr = forecast_inputs.forecast_arrays(data / "windows", data / "text", "train")
     n = COUNTS["train"]
     assert arr["text_feat"].shape == (n, TEXT_DIM) and arr["text_feat"].dtype == np.float32
@@ -148,14 +76,14 @@ def test_train_features_and_slug_are_required(tmp_path):
         forecast_inputs.forecast_arrays(data / "windows", data / "text", "train")
 
 
-def test_missing_folders_named(tmp_path, data):
+def test_missing_folders_named(tmp_path, train_data):
     from cotdrive_jax.train import train_and_evaluate
 
-    c = tiny_config(data)
+    c = tiny_config(train_data)
     c.data.windows = str(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="(?s)nowhere.*cotdrive_jax.data.prepare"):
         train_and_evaluate(c, tmp_path / "w")
-    c = tiny_config(data, **{"language.source": "student"})
+    c = tiny_config(train_data, **{"language.source": "student"})
     with pytest.raises(ValueError, match="student_text"):
         train_and_evaluate(c, tmp_path / "w")
 
@@ -179,20 +107,22 @@ def test_tiny_overfits_a_handful_of_windows(tmp_path, compile_cache):
     assert np.mean(loss[-5:]) < loss[0] / 10, (loss[0], loss[-5:])
 
 
-def test_same_seed_same_metrics(tmp_path, data, compile_cache):
+def test_same_seed_same_metrics(tmp_path, tiny_trained, compile_cache):
     from cotdrive_jax.train import train_and_evaluate
 
+    # Run a is the session's tiny_trained (the same config, trained earlier in this process).
+    data, run_a = tiny_trained
     c = tiny_config(data, **{"train.epochs": 1})
-    a = train_and_evaluate(c, tmp_path / "a")
+    a = json.loads((run_a / "summary.json").read_text())
     b = train_and_evaluate(c, tmp_path / "b")
-    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert rows(run_a) == rows(tmp_path / "b")
     assert a["val"] == b["val"] and a["val"]["num_windows"] == COUNTS["val"]
     c2 = tiny_config(data, **{"train.epochs": 1, "seed": 1})
     other = train_and_evaluate(c2, tmp_path / "c")
     assert other["val"]["loss"] != a["val"]["loss"]
-    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    cfg = json.loads((run_a / "config.json").read_text())
     assert cfg["model"]["text_dim"] == TEXT_DIM and cfg["model"]["fut_steps"] == 10
-    tags = event_tags(tmp_path / "a" / "tb")
+    tags = event_tags(run_a / "tb")
     assert {"train/loss", "train/lr", "val/rmse_avg", "val/loss"} <= tags
 
 
@@ -214,7 +144,7 @@ def event_tags(logdir: Path) -> set[str]:
     return tags
 
 
-def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, data, compile_cache,
+def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, train_data, compile_cache,
                                                   monkeypatch):
     from cotdrive_jax import train
     from cotdrive_jax.checkpoint import RunCheckpoints
@@ -230,7 +160,7 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, data, compile_cache,
         return out
 
     monkeypatch.setattr(train.forecast_inputs, "batch_fields", poisoned)
-    c = tiny_config(data, **{"train.ckpt_every": 4})
+    c = tiny_config(train_data, **{"train.ckpt_every": 4})
     with pytest.raises(train.NonFiniteLoss, match="at step 6 .*step 4"):
         train.train_and_evaluate(c, tmp_path / "w")
     ck = RunCheckpoints(tmp_path / "w")
@@ -259,12 +189,12 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def test_kill_mid_epoch_and_resume_equals_uninterrupted(tmp_path, data, compile_cache):
+def test_kill_mid_epoch_and_resume_equals_uninterrupted(tmp_path, train_data, compile_cache):
     from cotdrive_jax.train import train_and_evaluate
 
     overrides = {"train.epochs": 2, "train.ckpt_every": 2, "train.log_every": 1}
-    flags = [f"--config={CONFIG}:tiny", f"--config.data.windows={data / 'windows'}",
-             f"--config.data.text={data / 'text'}"] + [
+    flags = [f"--config={CONFIG}:tiny", f"--config.data.windows={train_data / 'windows'}",
+             f"--config.data.text={train_data / 'text'}"] + [
         f"--config.{k}={v}" for k, v in overrides.items()]
     work = tmp_path / "killed"
     script = tmp_path / "child.py"
@@ -291,7 +221,7 @@ def test_kill_mid_epoch_and_resume_equals_uninterrupted(tmp_path, data, compile_
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert "resumed" in resumed.stderr and "at step 6" in resumed.stderr
 
-    ref = train_and_evaluate(tiny_config(data, **overrides), tmp_path / "ref")
+    ref = train_and_evaluate(tiny_config(train_data, **overrides), tmp_path / "ref")
     killed = json.loads((work / "summary.json").read_text())
     assert rows(work) == rows(tmp_path / "ref")
     assert killed["val"] == ref["val"] and killed["best_step"] == ref["best_step"]

@@ -2,7 +2,7 @@
 
 One subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4 (set before jax
 is imported) trains the same tiny run over a mesh of all 4 devices (config.train.devices)
-through the real loop, steps issued back to back (DESIGN.md 9: the loop waits for each
+through the real loop, steps issued back to back (docs/design.md 9.3: the loop waits for each
 step, so no rendezvous hang); the 1-device reference runs in the test process. (2
 devices in one process are the reference of tests/test_distributed.py.)
 """
@@ -16,14 +16,7 @@ import textwrap
 
 import numpy as np
 
-from tests.test_train import (  # noqa: F401
-    REPO,
-    child_env,
-    compile_cache,
-    make_data,
-    rows,
-    tiny_config,
-)
+from tests.train_fixtures import REPO, child_env, rows, tiny_config
 
 OVERRIDES = {"train.epochs": 2, "train.log_every": 1, "eval.val_every": 0}
 
@@ -31,11 +24,10 @@ SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
     assert jax.device_count() == 4, jax.devices()
-    from tests.test_train import rows, tiny_config
-    from tests.test_train_sharding import OVERRIDES
+    from tests.train_fixtures import rows, tiny_config
     from cotdrive_jax.train import train_and_evaluate
     from pathlib import Path
-    data, work = Path(sys.argv[1]), Path(sys.argv[2])
+    data, work, OVERRIDES = Path(sys.argv[1]), Path(sys.argv[2]), json.loads(sys.argv[3])
     out = {}
     for n in (4,):
         c = tiny_config(data, **{"train.devices": n, **OVERRIDES})
@@ -51,17 +43,18 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_four_devices_match_one(tmp_path, compile_cache):  # noqa: F811
+def test_four_devices_match_one(tmp_path, train_data, compile_cache):
     from cotdrive_jax.train import train_and_evaluate
 
-    data = make_data(tmp_path / "data")
+    data = train_data
     # The 1-device reference runs here (its program is in the session's cache).
     ref = train_and_evaluate(tiny_config(data, **OVERRIDES, **{"train.devices": 1}),
                              tmp_path / "d1")
     one = {"loss": [r["loss"] for r in rows(tmp_path / "d1", "train")],
            "traj_nll": [r["traj_nll"] for r in rows(tmp_path / "d1", "train")],
            "devices": ref["devices"]}
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(data), str(tmp_path / "w")],
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(data), str(tmp_path / "w"),
+                           json.dumps(OVERRIDES)],
                           capture_output=True, text=True, env=child_env(compile_cache, 4),
                           cwd=REPO, timeout=420)
     lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]

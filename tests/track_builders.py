@@ -1,10 +1,12 @@
-"""Hand-built track tables for window and label tests."""
+"""Hand-built track tables for window, label and CS-LSTM export tests."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from cotdrive_jax.data.tracks import AgentType, TrackTable, from_partial
+
+FT = 0.3048  # metres per foot (NGSIM's and CS-LSTM's unit)
 
 
 def straight_track(agent, *, n, rate=10.0, x0=0.0, y0=0.0, speed=20.0, accel=0.0,
@@ -64,3 +66,35 @@ def random_highway(seed=0, n_agents=60, n_frames=400, rate=10.0, recordings=2):
             tr = {k: v[keep] for k, v in tr.items()}
         tracks.append(tr)
     return table_of(tracks, rate)
+
+
+def synthetic_table(*, agent_offset: int = 0, recording: int = 1) -> TrackTable:
+    """A 10 Hz three-lane platoon with lane changes both ways and a braking vehicle."""
+    rng = np.random.default_rng(0)
+    cols = {k: [] for k in ("recording", "agent", "frame", "x", "y", "lane")}
+    specs = []  # (lane path, start frame, n, y0 ft, speed ft/s, brake)
+    for i in range(14):
+        lane = 1 + i % 3
+        path = [lane]
+        if i in (2, 7):
+            path = [lane, lane - 1 if lane > 1 else lane + 1]
+        if i == 9:
+            path = [lane, lane + 1 if lane < 3 else lane - 1]
+        specs.append((path, 10 + 4 * i, 110 + 3 * (i % 4), 25.0 * i, 55.0 + i, i == 4))
+    for i, (path, start, n, y0, v, brake) in enumerate(specs):
+        k = np.arange(n)
+        speed = np.full(n, v)
+        if brake:
+            speed = np.where(k > 50, v * 0.4, v)
+        ly = y0 + np.cumsum(speed) / 10.0
+        lane = np.where(k < n // 2, path[0], path[-1])
+        lx = 12.0 * (lane - 0.5) + rng.normal(0, 0.1, n)
+        cols["recording"].append(np.full(n, recording))
+        cols["agent"].append(np.full(n, i + 1 + agent_offset))
+        cols["frame"].append(start + k)
+        cols["x"].append(ly * FT)
+        cols["y"].append(-lx * FT)
+        cols["lane"].append(lane)
+    c = {k: np.concatenate(v) for k, v in cols.items()}
+    c["lane_sign"] = np.ones(len(c["agent"]), np.int8)
+    return from_partial(c, {"source": "synthetic", "frame_rate": 10.0})
