@@ -35,9 +35,22 @@ import numpy as np
 from flax import nnx
 
 from cotdrive_jax import cli_logging
+from cotdrive_jax import pretrained as pretrained_lib
 from cotdrive_jax import sharding as sharding_lib
+from cotdrive_jax.baselines import constant_velocity
 from cotdrive_jax.data import forecast_inputs
+from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
+from cotdrive_jax.forecaster_setup import data_folders, restore_model
 from cotdrive_jax.io_utils import write_json
+from cotdrive_jax.losses import stage2_loss
+from cotdrive_jax.metrics import (
+    ForecastMetrics,
+    format_table,
+    markdown_table,
+    most_probable_trajectory,
+    top_k_trajectories,
+)
+from cotdrive_jax.model.config import num_modes as model_modes
 
 log = logging.getLogger("cotdrive_jax.evaluate")
 
@@ -59,13 +72,8 @@ class SplitRunner:
 
     def __init__(self, graphdef, mesh, config, task, *, top_k: int | None = None,
                  batch_size: int | None = None):
-        from cotdrive_jax.losses import stage2_loss
-        from cotdrive_jax.metrics import most_probable_trajectory, top_k_trajectories
-
         self.mesh, self.task, self.config = mesh, task, config
         self.batch_size = _eval_batch_size(batch_size or config.eval.batch_size, mesh)
-        from cotdrive_jax.model.config import num_modes as model_modes
-
         num_modes = model_modes(config.model)  # 1 for ensemble "0"
         k = top_k if top_k is not None else config.eval.get("top_k", 0)
         self.k = min(int(k) or num_modes, num_modes)  # the k actually scored
@@ -88,9 +96,6 @@ class SplitRunner:
             baseline: bool = False) -> dict:
         """{"model": ForecastMetrics result, "loss": mean stage-2 metrics, "seconds",
         and with `baseline` "constant_velocity": its result}."""
-        from cotdrive_jax.baselines import constant_velocity
-        from cotdrive_jax.metrics import ForecastMetrics
-
         model_m = ForecastMetrics(self.task)
         cv_m = ForecastMetrics(self.task) if baseline else None
         sums: dict[str, float] = {}
@@ -124,47 +129,6 @@ class SplitRunner:
         return result
 
 
-# ------------------------------------------------------------------------- restoring
-def restore_model(workdir: str | Path, *, which: str = "best"):
-    """(config, graphdef, params, rest, info) of a training workdir."""
-    from cotdrive_jax import train as train_lib
-    from cotdrive_jax.checkpoint import RunCheckpoints, abstract, restore_best
-
-    workdir = Path(workdir)
-    config = train_lib.read_config(workdir)
-    mesh = sharding_lib.data_mesh()
-    repl = sharding_lib.replicated(mesh)
-    model = nnx.eval_shape(lambda: train_lib.build_model(config.model, 0, jit=False))
-    graphdef, params_a, rest_a = train_lib.split_model(model)
-    put = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl),
-                       {"params": params_a, "rest": rest_a})
-    if which not in ("best", "latest"):
-        raise ValueError(f"checkpoint {which!r}: 'best' or 'latest'")
-    if which == "best":
-        got = restore_best(workdir, put)
-        if got is not None:
-            tree, meta, step = got
-            return config, graphdef, tree["params"], tree["rest"], {
-                "checkpoint": "best", "step": step, "val": meta.get("val")}
-        log.warning("%s: no best checkpoint (no validation yet); using the newest", workdir)
-    # The newest full train state: build its abstract tree the way train.py does.
-    tx, _ = train_lib.make_optimizer(config.train, 1)
-    state_a = jax.eval_shape(lambda: train_lib.init_state(put["params"], put["rest"], tx))
-    state_a = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl),
-                           state_a)
-    ckpts = RunCheckpoints(workdir)
-    try:
-        step = ckpts.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"{workdir}: no checkpoint (train first: python -m "
-                                    f"cotdrive_jax.train --config ... --workdir {workdir})")
-        state, _ = ckpts.restore(step, abstract(state_a), None)
-    finally:
-        ckpts.close()
-    return config, graphdef, state["params"], state["rest"], {"checkpoint": "latest",
-                                                              "step": step}
-
-
 # ---------------------------------------------------------------------------- figures
 def choose_windows(arrays: dict[str, np.ndarray], n: int) -> list[int]:
     """A few informative windows: lane changes first (spread over the split), then keeps."""
@@ -185,7 +149,7 @@ def choose_windows(arrays: dict[str, np.ndarray], n: int) -> list[int]:
 
 
 def _ellipse(ax, mx, my, sx, sy, rho, **kw):
-    from matplotlib.patches import Ellipse
+    from matplotlib.patches import Ellipse  # optional heavy dependency (figures)
 
     cov = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
     vals, vecs = np.linalg.eigh(cov)
@@ -200,13 +164,10 @@ def _ellipse(ax, mx, my, sx, sy, rho, **kw):
 def save_mode_figures(graphdef, params, rest, arrays, task, indices, out_dir: Path, *,
                       split: str, config) -> list[Path]:
     """PNGs of the predicted modes with 1-sigma ellipses for `indices` windows."""
-    import matplotlib
+    import matplotlib  # optional heavy dependency: only figures need it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from cotdrive_jax.baselines import constant_velocity
-    from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
+    import matplotlib.pyplot as plt  # (after use("Agg"): no display)
 
     if not indices:
         return []
@@ -285,8 +246,6 @@ def min_k_table(results: dict[str, dict], k: int) -> str:
                                                                               "mr_"))]
         cells = [name] + ["-" if res.get(x) is None else f"{res[x]:.3f}" for x in ks]
         rows.append(cells + ["-"] * (4 - len(cells)))
-    from cotdrive_jax.metrics import markdown_table
-
     return markdown_table(rows)
 
 
@@ -298,12 +257,7 @@ def evaluate(workdir: str | Path | None, split: str = "test", *, which: str = "b
     """Score `split` with the workdir's best (or newest) checkpoint, or with the
     `pretrained` folder (workdir None); writes to `out_dir` (default WORKDIR/eval or
     PRETRAINED/eval); returns the JSON dict."""
-    from cotdrive_jax import train as train_lib
-    from cotdrive_jax.metrics import format_table
-
     if pretrained is not None:
-        from cotdrive_jax import pretrained as pretrained_lib
-
         config, graphdef, params, rest, info = pretrained_lib.restore(
             pretrained, windows=windows, text=text, score_without_text=True)
         eval_dir = Path(out_dir) if out_dir else Path(pretrained) / "eval"
@@ -316,7 +270,7 @@ def evaluate(workdir: str | Path | None, split: str = "test", *, which: str = "b
             config.data.text = text
             config.language.source = "teacher"
         eval_dir = Path(out_dir) if out_dir else workdir / "eval"
-    folders = train_lib.data_folders(config)
+    folders = data_folders(config)
     task = forecast_inputs.task_of(folders["windows"])
     arrays = forecast_inputs.forecast_arrays(folders["windows"], folders["text"], split,
                                              slug=folders["slug"],
@@ -366,14 +320,11 @@ def evaluate_text_sources(workdir: str | Path, texts: dict[str, str | Path], *,
     windows: those of `split` that *every* source annotates (the student annotates a
     subset on CPU), so the rows differ only in the language input. Writes
     WORKDIR/eval/{split}_text_sources.json."""
-    from cotdrive_jax import train as train_lib
-    from cotdrive_jax.metrics import format_table
-
     if not texts:
         raise ValueError("no text sources to compare")
     workdir = Path(workdir)
     config, graphdef, params, rest, info = restore_model(workdir, which=which)
-    folders = train_lib.data_folders(config)
+    folders = data_folders(config)
     task = forecast_inputs.task_of(folders["windows"])
     per_source = {name: forecast_inputs.forecast_arrays(
         folders["windows"], str(text), split, slug=folders["slug"],

@@ -15,8 +15,8 @@ The folder (model/pretrained.py has the file formats; docs/pretrained.md the who
                        eval/test.json, the training command, the model config
 
 `save_pretrained(workdir, out)` restores the workdir's checkpoint the way evaluate does
-(evaluate.restore_model); `restore(folder)` gives what restore_model gives, so evaluate
-and export take either. Loading checks every tensor against the config (one line naming
+(forecaster_setup.restore_model); `restore(folder)` gives what restore_model gives, so
+evaluate and export take either. Loading checks every tensor against the config (one line naming
 a missing, extra or misshapen one).
 """
 
@@ -33,11 +33,10 @@ import jax
 import ml_collections
 from flax import nnx
 
-from cotdrive_jax import evaluate
 from cotdrive_jax import sharding as sharding_lib
-from cotdrive_jax import train as train_lib
 from cotdrive_jax.configs import common as config_common
 from cotdrive_jax.data import forecast_inputs
+from cotdrive_jax.forecaster_setup import quiet_libraries, restore_model, split_model
 from cotdrive_jax.metrics import markdown_table
 from cotdrive_jax.model import Forecaster
 from cotdrive_jax.model import pretrained as files
@@ -108,7 +107,7 @@ def save_pretrained(workdir: str | Path, out: str | Path, *, which: str = "best"
     returns its config.json."""
     workdir = Path(workdir)
     files.check_replaceable(out)  # before restoring
-    config, graphdef, params, rest, info = evaluate.restore_model(workdir, which=which)
+    config, graphdef, params, rest, info = restore_model(workdir, which=which)
     model = nnx.merge(graphdef, *jax.device_get((params, rest)))
     report = _eval_report(workdir)
     training = config.to_dict()
@@ -159,7 +158,7 @@ def check_task(meta: dict, windows: str | Path) -> None:
 def restore(folder: str | Path, *, windows: str | None = None, text: str | None = None,
             score_without_text: bool = False):
     """(config, graphdef, params, rest, info) of a pretrained folder, as
-    evaluate.restore_model gives for a workdir. `windows` / `text` replace the recorded
+    forecaster_setup.restore_model gives for a workdir. `windows` / `text` replace the recorded
     data folders; `score_without_text`: with no `text` and the recorded text folder gone,
     the windows are scored without annotations (a warning) instead of an error."""
     folder = Path(folder)
@@ -178,7 +177,7 @@ def restore(folder: str | Path, *, windows: str | None = None, text: str | None 
         config.language.source = "none"
     if Path(str(config.data.get("windows", ""))).is_dir():
         check_task(meta, config.data.windows)
-    graphdef, params, rest = train_lib.split_model(model)
+    graphdef, params, rest = split_model(model)
     params, rest = sharding_lib.replicate((params, rest), sharding_lib.data_mesh())
     src = meta.get("source", {})
     info = {"checkpoint": "pretrained", "step": src.get("step"),
@@ -293,7 +292,7 @@ def main(argv=None) -> None:
     p.add_argument("--checkpoint", default="best", choices=("best", "latest"))
     p.add_argument("--command", default=None, help="the training command, for the card")
     args = p.parse_args(argv)
-    train_lib.quiet_libraries()
+    quiet_libraries()
     try:
         meta = save_pretrained(args.workdir, args.out, which=args.checkpoint,
                                command=args.command)

@@ -53,6 +53,8 @@ import os
 
 import jax
 import numpy as np
+from jax._src import distributed as jax_distributed
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 log = logging.getLogger(__name__)
@@ -161,9 +163,7 @@ _keys = itertools.count()  # advances alike on every process: the same calls in 
 
 
 def _client():
-    from jax._src import distributed
-
-    client = distributed.global_state.client
+    client = jax_distributed.global_state.client
     if client is None:
         raise RuntimeError("several processes but no jax.distributed client")
     return client
@@ -241,8 +241,6 @@ def replicate(tree, mesh: Mesh):
     sharding = replicated(mesh)
     if jax.process_count() == 1:
         return jax.device_put(tree, sharding)
-    from jax.experimental import multihost_utils
-
     sync("replicate")  # align first: a gloo collective waits 30 s for a late peer
     host = multihost_utils.broadcast_one_to_all(tree)
 
@@ -264,8 +262,6 @@ def shard_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array
 def to_host(x) -> np.ndarray:
     """A (possibly multi-process) global array -> the whole numpy array on every host."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
 

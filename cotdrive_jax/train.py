@@ -6,7 +6,11 @@
     python -m cotdrive_jax.evaluate --workdir runs/sumo_highway/train      # test table
 
 Importable: `train_and_evaluate(config, workdir) -> dict` (validation every epoch; the
-test split is evaluate.py's job).
+test split is evaluate.py's job). The setup it shares with evaluation (config, data
+folders, model, optimizer, state) is forecaster_setup.py; the loop it shares with the
+student LM's fine-tuning (resume, NaN stop, progress, metrics, validation, best,
+checkpoints) is training/loop.py. This module supplies the forecaster's part: the step,
+the grain batches, the rows and the validation (a training.loop.TrainTask).
 
 WORKDIR after a run:
     config.json          the resolved config (model fields filled from the data); evaluate
@@ -15,7 +19,7 @@ WORKDIR after a run:
                          ("split": "val"); rewritten to the restored step on resume
     tb/                  TensorBoard event files (tensorboardX; `tensorboard --logdir`)
     checkpoints/<step>/  the latest `train.keep` checkpoints: params, optimizer state,
-                         step and the grain iterator (checkpoint.py)
+                         step and the grain iterator (training/checkpoints.py)
     best/<step>/         parameters of the best validation step (config.eval.best_metric)
     summary.json         what `train_and_evaluate` returned
 
@@ -26,7 +30,7 @@ annealing from train.lr to train.lr_min, restarted every train.restart_epochs). 
 jitted once over a 1-D "data" mesh of every device (sharding.py): the batch is split on
 its leading axis, the state replicated and donated. Every step's metrics are fetched
 before the next step is issued: the NaN/inf check needs them, and on CPU multi-device
-steps issued back to back hang in an XLA rendezvous (DESIGN.md 9).
+steps issued back to back hang in an XLA rendezvous (docs/design.md section 9.3).
 
 Resume: rerunning the same command on the same WORKDIR restores the newest checkpoint
 (state, data iterator, log accumulators, best-so-far) and continues; the metrics equal an
@@ -57,160 +61,55 @@ process's on the same global batch up to float summation order (tests/test_distr
 from __future__ import annotations
 
 import argparse
-import copy
-import json
 import logging
-import math
 import os
-import shutil
 import sys
-import time
 from pathlib import Path
-from typing import Any
 
 import jax
-import jax.numpy as jnp
-import ml_collections
-import numpy as np
 import optax
 from flax import nnx
 
-from cotdrive_jax import cli_logging, config_loader
+from cotdrive_jax import config_loader
+from cotdrive_jax import evaluate as evaluate_lib
 from cotdrive_jax import sharding as sharding_lib
-from cotdrive_jax.config_loader import load_config, load_config_module  # noqa: F401 (train.X)
+from cotdrive_jax.config_loader import load_config, load_config_module
 from cotdrive_jax.data import forecast_inputs, pipeline
-from cotdrive_jax.dtypes import resolve_dtype
-from cotdrive_jax.io_utils import atomic_path, write_json
+from cotdrive_jax.forecaster_setup import (
+    CONFIG_JSON,
+    abstract_model,
+    build_model,
+    data_folders,
+    init_state,
+    learning_rate,
+    make_optimizer,
+    quiet_libraries,
+    read_config,
+    resolve_config,
+    save_config,
+    split_model,
+)
+from cotdrive_jax.io_utils import write_json
+from cotdrive_jax.losses import stage2_loss
+from cotdrive_jax.training import loop
+from cotdrive_jax.training.checkpoints import RunCheckpoints
+from cotdrive_jax.training.loop import NonFiniteLoss
+from cotdrive_jax.training.metrics_log import METRICS_JSONL, MetricsLog
 
 log = logging.getLogger("cotdrive_jax.train")
 
-CONFIG_JSON = "config.json"
-METRICS_JSONL = "metrics.jsonl"
+# The names this module has always offered (notebooks, tests and benches use train.X);
+# the setup ones live in forecaster_setup, the loop's in training/.
+__all__ = ["CONFIG_JSON", "METRICS_JSONL", "MetricsLog", "NonFiniteLoss", "abstract_model",
+           "build_model", "data_folders", "init_state", "jit_train_step", "learning_rate",
+           "load_config", "load_config_module", "main", "make_optimizer", "make_train_step",
+           "quiet_libraries", "read_config", "resolve_config", "save_config", "split_model",
+           "train_and_evaluate"]
 
 
-class NonFiniteLoss(FloatingPointError):
-    """The loss or the gradient norm became NaN/inf; the run stopped before saving it."""
-
-
-# ----------------------------------------------------------------------------- configs
-def data_folders(config) -> dict[str, Any]:
-    """{"windows", "text", "slug"} for the config; errors name a missing folder.
-
-    The text folder follows config.language.source: "teacher" reads data.text (the
-    teacher's dataset); "student" reads language.student_text (the student LM's
-    annotations of the same windows, issue 5)."""
-    prepare = config.data.get("prepare", "")
-    windows = str(config.data.windows)
-    source = config.language.source
-    if source == "teacher":
-        text = str(config.data.text)
-    elif source == "student":
-        text = str(config.language.get("student_text", ""))
-        if not text:
-            raise ValueError("language.source='student' needs language.student_text (the "
-                             "student's annotation dataset folder with features/)")
-    elif source == "none":
-        text = ""
-    else:
-        raise ValueError(f"language.source={source!r}: 'teacher', 'student' or 'none'")
-    _require(windows, "prepared windows", prepare)
-    if text:
-        _require(text, f"text ({source})", prepare)
-        if not (Path(text) / "features").is_dir():
-            raise FileNotFoundError(
-                f"text folder {text!r} has no features/: cache them with python -m "
-                f"cotdrive_jax.text.features --dataset {text}")
-    return {"windows": windows, "text": text or None,
-            "slug": config.data.get("feature_slug", "") or None}
-
-
-def _require(path: str, what: str, prepare: str) -> None:
-    if not Path(path).is_dir():
-        hint = f" Prepare it with:\n{prepare}\n" if prepare else " "
-        raise FileNotFoundError(f"{what} folder {path!r} not found.{hint}or point the config "
-                                f"at it (--config.data.windows=DIR --config.data.text=DIR)")
-
-
-def resolve_config(config, task, text_dim: int) -> ml_collections.ConfigDict:
-    """A copy of `config` with the model's data-dependent fields set from the data."""
-    want = config.get("task", "")
-    family = "highway" if task.highway else "urban"
-    if want and want != family and want != task.name:
-        raise ValueError(f"config {config.get('name')!r} is for the {want} task but the "
-                         f"windows in {config.data.windows} are {task.name!r}")
-    c = ml_collections.ConfigDict(copy.deepcopy(config.to_dict()))
-    c.model.hist_steps = task.hist_steps
-    c.model.fut_steps = task.fut_steps
-    c.model.num_agents = 1 + task.max_neighbours
-    c.model.text_dim = int(text_dim)
-    c.model.dtype = resolve_dtype(c.model.dtype, what="forecaster")
-    if "num_features" in c.model:
-        c.model.num_features = forecast_inputs.tasks_lib.NUM_FEATURES
-    return c
-
-
-def save_config(config, workdir: Path) -> None:
-    with atomic_path(workdir / CONFIG_JSON) as tmp:
-        tmp.write_text(config.to_json_best_effort(indent=2, sort_keys=True) + "\n")
-
-
-def read_config(workdir: str | Path) -> ml_collections.ConfigDict:
-    path = Path(workdir) / CONFIG_JSON
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: not a training workdir")
-    return ml_collections.ConfigDict(json.loads(path.read_text()))
-
-
-# ------------------------------------------------------------------------ model, state
-def build_model(model_config, seed: int, *, jit: bool = True):
-    """The Forecaster with its initial parameters. `jit`: initialise in one compiled
-    program instead of hundreds of eager ops (each of which XLA compiles on first use)."""
-    from cotdrive_jax.model import Forecaster
-
-    if not jit:
-        return Forecaster(model_config, rngs=nnx.Rngs(int(seed)))
-    return nnx.jit(lambda key: Forecaster(model_config, rngs=nnx.Rngs(key)))(
-        jax.random.key(int(seed)))
-
-
-def split_model(model):
-    """(graphdef, params, rest): trainable nnx.Param leaves and every other variable."""
-    return nnx.split(model, nnx.Param, ...)
-
-
-def abstract_model(model_config):
-    """(graphdef, abstract params, abstract rest) without allocating parameters."""
-    model = nnx.eval_shape(lambda: build_model(model_config, 0, jit=False))
-    return split_model(model)
-
-
-def learning_rate(train_config, steps_per_epoch: int):
-    """SGDR (cosine annealing with warm restarts): within each cycle of restart_epochs
-    epochs the rate decays from lr to lr_min on a cosine, then restarts at lr.
-
-    The same values as optax.sgdr_schedule with equal cycles and no warm-up, written as one
-    cosine of (step mod cycle) so the compiled step does not depend on the run's length."""
-    cycle = max(1, int(round(train_config.restart_epochs * steps_per_epoch)))
-    lr, lr_min = float(train_config.lr), float(train_config.lr_min)
-    cosine = optax.cosine_decay_schedule(lr, cycle, alpha=lr_min / lr)
-    return lambda count: cosine(jnp.mod(count, cycle))
-
-
-def make_optimizer(train_config, steps_per_epoch: int):
-    schedule = learning_rate(train_config, steps_per_epoch)
-    tx = optax.chain(optax.clip_by_global_norm(train_config.clip_norm),
-                     optax.adam(schedule, b1=train_config.b1, b2=train_config.b2))
-    return tx, schedule
-
-
-def init_state(params, rest, tx) -> dict:
-    return {"step": jnp.zeros((), jnp.int32), "params": params,
-            "opt_state": tx.init(params), "rest": rest}
-
-
+# --------------------------------------------------------------------------------- step
 def make_train_step(graphdef, tx, *, alpha: float, num_lon: int):
     """The pure step (state, batch, rng) -> (state, metrics) (not jitted)."""
-    from cotdrive_jax.losses import stage2_loss
 
     def step(state, batch, rng):
         del rng  # the model is deterministic (no dropout); kept for the interface
@@ -237,77 +136,79 @@ def jit_train_step(step_fn, mesh):
                    donate_argnums=(0,))
 
 
-# ----------------------------------------------------------------------------- logging
-class MetricsLog:
-    """metrics.jsonl (one fsynced line per row) + TensorBoard event files (tensorboardX)."""
+class ForecasterTask(loop.TrainTask):
+    """The forecaster's part of training.loop: grain batches sharded over the mesh, the
+    jitted step, "train" rows with the learning rate, validation on the val split."""
 
-    def __init__(self, workdir: Path, *, resume_step: int | None, enabled: bool = True):
-        self.path = workdir / METRICS_JSONL
-        self.enabled = enabled
-        self.writer = None
-        if not enabled:
-            return
-        if resume_step is None:
-            rows = []
-        else:  # keep the rows up to the restored step: the rerun writes the rest again
-            rows = [r for r in self.read(self.path) if r.get("step", 0) <= resume_step]
-        with atomic_path(self.path) as tmp:
-            tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:  # optional: metrics.jsonl has everything
-            log.warning("tensorboardX is not installed: no TensorBoard event files")
-        else:
-            purge = None if resume_step is None else resume_step + 1
-            self.writer = SummaryWriter(str(workdir / "tb"), purge_step=purge)
+    def __init__(self, config, *, folders: dict, task, mesh, iterator, step_fn, schedule,
+                 graphdef, steps_per_epoch: int):
+        self.config, self.folders, self.mesh, self.iterator = config, folders, mesh, iterator
+        self.step_fn, self.schedule, self.spe = step_fn, schedule, steps_per_epoch
+        self.validator = evaluate_lib.SplitRunner(graphdef, mesh, config, task)
+        self.val_arrays = None
+        self.base_rng = jax.random.key(int(config.seed))
+        self.compiled = False
 
-    @staticmethod
-    def read(path: str | Path) -> list[dict]:
-        path = Path(path)
-        if not path.exists():
-            return []
-        rows = []
-        for line in path.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:  # a line torn by a kill: dropped
-                continue
-        return rows
+    def next_batch(self, step: int):
+        host = forecast_inputs.batch_fields(next(self.iterator))
+        return sharding_lib.shard_batch(host, self.mesh)
 
-    def write(self, row: dict) -> None:
-        if not self.enabled:
-            return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row, sort_keys=True, default=_num) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        if self.writer is not None:
-            split = row.get("split", "train")
-            for k, v in row.items():
-                if k in ("step", "epoch", "split") or not isinstance(v, int | float):
-                    continue
-                if v is not None and math.isfinite(v):
-                    self.writer.add_scalar(f"{split}/{k}", v, row["step"])
-            self.writer.flush()
+    def train_step(self, state, batch, step: int):
+        rng = jax.random.fold_in(self.base_rng, step)
+        if not self.compiled:
+            # Compile first, then wait for every process: the step's collectives (gloo on
+            # CPU) give a peer still compiling only 30 s, and compile times differ (a busy
+            # host; a persistent compilation cache hit on one process while another
+            # compiles: its entries match only the writer's key).
+            self.step_fn.lower(state, batch, rng).compile()
+            sharding_lib.sync("train_step_compiled")
+            self.compiled = True
+        state, metrics = self.step_fn(state, batch, rng)
+        return state, jax.device_get(metrics)  # blocks: NaN check, CPU rendezvous
 
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+    def train_row(self, step: int, means: dict) -> dict:
+        return {**means, "lr": float(self.schedule(step - 1))}
 
+    def epoch_of(self, step: int) -> int:
+        return (step - 1) // self.spe + 1
 
-def _num(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o))
+    def where(self, step: int) -> str:
+        return f"epoch {self.epoch_of(step)}"
+
+    def validate(self, state, step: int) -> dict:
+        if self.val_arrays is None:
+            f, c = self.folders, self.config
+            self.val_arrays = forecast_inputs.spread_subset(
+                forecast_inputs.forecast_arrays(f["windows"], f["text"], "val", slug=f["slug"],
+                                                text_dim=c.model.text_dim),
+                int(c.eval.val_windows))
+            if jax.process_count() > 1:
+                _compile_validation(self.validator, state, self.val_arrays, self.mesh)
+                sharding_lib.sync("val_step_compiled")  # as for the train step
+        out = self.validator.run(state["params"], state["rest"], self.val_arrays)
+        return {**out["loss"], **out["model"]}
+
+    def score(self, values: dict) -> float:
+        best_metric = self.config.eval.best_metric
+        value = values.get(best_metric)
+        if value is None and best_metric in ("wsade", "wsfde"):
+            # WSADE needs windows of every type group; without pedestrians or bikes in the
+            # val split, the plain ADE (FDE) decides.
+            value = values.get(best_metric[2:])
+        if value is None:
+            raise KeyError(f"eval.best_metric={best_metric!r} has no value among the "
+                           f"validation metrics {sorted(values)} (the val split has "
+                           f"{len(self.val_arrays['text_valid'])} windows)")
+        return value
+
+    def best_tree(self, state):
+        return {"params": state["params"], "rest": state["rest"]}
 
 
 # ------------------------------------------------------------------------------- train
 def train_and_evaluate(config, workdir: str | Path) -> dict:
     """Train `config` in `workdir` (resuming from its newest checkpoint), validating every
     `eval.val_every` epochs; returns a summary dict (also written to summary.json)."""
-    from cotdrive_jax import evaluate as evaluate_lib
-    from cotdrive_jax.checkpoint import RunCheckpoints, abstract
-
     sharding_lib.maybe_initialize_distributed()
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -348,7 +249,6 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
                                   num_epochs=None, shard_index=pindex, shard_count=pcount,
                                   worker_count=config.data.worker_count,
                                   prefetch=config.data.prefetch, read_threads=read_threads)
-    iterator = iter(loader)
 
     model = build_model(config.model, config.seed)
     graphdef, params, rest = split_model(model)
@@ -357,138 +257,32 @@ def train_and_evaluate(config, workdir: str | Path) -> dict:
     state = sharding_lib.replicate(init_state(params, rest, tx), mesh)
     num_params = int(sum(x.size for x in jax.tree.leaves(params)))
 
-    ckpts = RunCheckpoints(workdir, keep=int(tc.keep))
-    meta = {"acc": {}, "acc_steps": 0, "best": None, "best_step": None, "last_val": None}
-    start = ckpts.latest_step()
-    # Every process must resume from the same step (WORKDIR on storage they all share).
-    sharding_lib.agree(start, f"the newest checkpoint in {workdir / 'checkpoints'} (null: "
-                       f"none; is WORKDIR on storage every process shares?)")
-    if start is not None:
-        state, meta = ckpts.restore(start, abstract(state), iterator)
-        log.info("resumed from %s at step %d", workdir / "checkpoints", start)
-    elif lead and (workdir / "best").exists():
-        # A fresh run in a reused workdir: an old best/ would outrank (or shadow) this
-        # run's, and evaluate would score the old parameters.
-        log.info("fresh run: removing the previous run's %s", workdir / "best")
-        shutil.rmtree(workdir / "best")
-    sharding_lib.sync("train_start")  # nobody touches best/ before it is gone
-    step = int(jax.device_get(state["step"]))
-    mlog = MetricsLog(workdir, resume_step=start, enabled=lead)
-
-    train_step = jit_train_step(make_train_step(graphdef, tx, alpha=tc.alpha,
-                                                num_lon=config.model.num_lon), mesh)
-    validator = evaluate_lib.SplitRunner(graphdef, mesh, config, task)
-    val_arrays = None
+    step_fn = jit_train_step(make_train_step(graphdef, tx, alpha=tc.alpha,
+                                             num_lon=config.model.num_lon), mesh)
+    fc = ForecasterTask(config, folders=folders, task=task, mesh=mesh, iterator=iter(loader),
+                        step_fn=step_fn, schedule=schedule, graphdef=graphdef,
+                        steps_per_epoch=steps_per_epoch)
     best_metric = config.eval.best_metric
-    base_rng = jax.random.key(int(config.seed))
-
-    bar = None
-    if lead and tc.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total_steps, initial=step, unit="step", desc=config.get("name", "train"),
-                   dynamic_ncols=True)
-    t_start = time.perf_counter()
-    timed_steps, timed_s = 0, 0.0  # steps after the first of this process (compile excluded)
-    val_result = meta.get("last_val")
-    compiled = False
-    try:
-        while step < total_steps:
-            t0 = time.perf_counter()
-            host = forecast_inputs.batch_fields(next(iterator))
-            batch = sharding_lib.shard_batch(host, mesh)
-            rng = jax.random.fold_in(base_rng, step)
-            if not compiled:
-                # Compile first, then wait for every process: the step's collectives
-                # (gloo on CPU) give a peer still compiling only 30 s, and compile times
-                # differ (a busy host; a persistent compilation cache hit on one process
-                # while another compiles: its entries match only the writer's key).
-                train_step.lower(state, batch, rng).compile()
-                sharding_lib.sync("train_step_compiled")
-                compiled = True
-            state, metrics = train_step(state, batch, rng)
-            metrics = jax.device_get(metrics)  # blocks: NaN check, CPU rendezvous (module doc)
-            step += 1
-            bad = [k for k in ("loss", "grad_norm") if not np.isfinite(metrics[k])]
-            if bad:
-                msg = (f"non-finite {' and '.join(bad)} at step {step} (epoch "
-                       f"{(step - 1) // steps_per_epoch + 1}): loss={float(metrics['loss'])}, "
-                       f"grad_norm={float(metrics['grad_norm'])}; stopped without saving "
-                       f"this step; the newest checkpoint in {workdir / 'checkpoints'} "
-                       f"(step {ckpts.latest_step()}) is the last good one")
-                mlog.write({"step": step, "split": "error", "error": msg})
-                raise NonFiniteLoss(msg)
-            dt = time.perf_counter() - t0
-            if step - 1 != (start or 0):
-                timed_steps += 1
-                timed_s += dt
-            acc = meta["acc"]
-            for k, v in metrics.items():
-                acc[k] = acc.get(k, 0.0) + float(v)
-            meta["acc_steps"] += 1
-            epoch = (step - 1) // steps_per_epoch + 1
-            rate = tc.batch_size * timed_steps / timed_s if timed_s > 0 else None
-            if step % tc.log_every == 0 or step == total_steps:
-                row = {k: v / meta["acc_steps"] for k, v in acc.items()}
-                row.update(step=step, epoch=epoch, split="train", lr=float(schedule(step - 1)))
-                mlog.write(row)
-                meta["acc"], meta["acc_steps"] = {}, 0
-            if bar is not None:
-                bar.update(1)
-                if step % max(1, min(10, tc.log_every)) == 0 or step == total_steps:
-                    bar.set_postfix(loss=f"{float(metrics['loss']):.3f}",
-                                    samples_s=f"{rate:.0f}" if rate else "-")
-            epoch_end = step % steps_per_epoch == 0 or step == total_steps
-            val_every = int(config.eval.val_every)
-            if epoch_end and val_every and (epoch % val_every == 0 or step == total_steps):
-                if val_arrays is None:
-                    val_arrays = forecast_inputs.spread_subset(
-                        forecast_inputs.forecast_arrays(
-                            folders["windows"], folders["text"], "val", slug=folders["slug"],
-                            text_dim=config.model.text_dim), int(config.eval.val_windows))
-                    if pcount > 1:
-                        _compile_validation(validator, state, val_arrays, mesh)
-                        sharding_lib.sync("val_step_compiled")  # as for the train step
-                out = validator.run(state["params"], state["rest"], val_arrays)
-                val_result = {**out["loss"], **out["model"]}
-                value = val_result.get(best_metric)
-                if value is None and best_metric in ("wsade", "wsfde"):
-                    # WSADE needs windows of every type group; without pedestrians or
-                    # bikes in the val split, the plain ADE (FDE) decides.
-                    value = val_result.get(best_metric[2:])
-                if value is None:
-                    raise KeyError(f"eval.best_metric={best_metric!r} has no value among the "
-                                   f"validation metrics {sorted(val_result)} (the val split "
-                                   f"has {len(val_arrays['text_valid'])} windows)")
-                improved = meta["best"] is None or value < meta["best"]
-                # One decision for all: every process must call save_best, or none.
-                improved = bool(sharding_lib.broadcast_json("improved", improved))
-                if improved:
-                    meta["best"], meta["best_step"] = float(value), step
-                    ckpts.save_best(step, {"params": state["params"], "rest": state["rest"]},
-                                    {"step": step, "epoch": epoch, "val": val_result})
-                meta["last_val"] = val_result
-                mlog.write({**val_result, "step": step, "epoch": epoch, "split": "val",
-                            "best": improved})
-                msg = (f"epoch {epoch} step {step}: val loss {val_result['loss']:.4f}, "
-                       f"{best_metric} {value:.4f}{' (best)' if improved else ''}")
-                (bar.write if bar is not None else log.info)(msg)
-            if step % tc.ckpt_every == 0 or epoch_end:
-                ckpts.save(step, state, iterator, meta)
-    finally:
-        if bar is not None:
-            bar.close()
-        mlog.close()
-        ckpts.close()
+    plan = loop.Plan(total_steps=total_steps, steps_per_epoch=steps_per_epoch,
+                     row_every=int(tc.log_every), ckpt_every=int(tc.ckpt_every),
+                     val_every=int(config.eval.val_every), val_at_end=True,
+                     best_metric=best_metric, progress=bool(tc.progress),
+                     desc=config.get("name", "train"), samples_per_step=int(tc.batch_size),
+                     owner="cotdrive_jax.train",
+                     kill_at_step=int(tc.get("debug_kill_at_step", 0)))
+    result = loop.run(fc, state, workdir=workdir, ckpts=RunCheckpoints(workdir,
+                                                                       keep=int(tc.keep)),
+                      plan=plan)
+    timed = result.timed_s > 0
     summary = {
-        "workdir": str(workdir), "steps": step, "total_steps": total_steps,
+        "workdir": str(workdir), "steps": result.step, "total_steps": total_steps,
         "steps_per_epoch": steps_per_epoch, "epochs": total_steps / steps_per_epoch,
         "batch_size": int(tc.batch_size), "devices": int(mesh.devices.size),
         "processes": pcount, "num_params": num_params,
-        "samples_per_s": (tc.batch_size * timed_steps / timed_s) if timed_s > 0 else None,
-        "train_seconds": time.perf_counter() - t_start,
-        "best_step": meta["best_step"], "best_metric": best_metric, "best": meta["best"],
-        "val": val_result,
+        "samples_per_s": tc.batch_size * result.timed_steps / result.timed_s if timed else None,
+        "train_seconds": result.seconds,
+        "best_step": result.meta["best_step"], "best_metric": best_metric,
+        "best": result.meta["best"], "val": result.meta["last_val"],
     }
     if lead:
         write_json(workdir / "summary.json", summary)
@@ -509,17 +303,6 @@ def _compile_validation(validator, state, val_arrays, mesh) -> None:
 
 
 # --------------------------------------------------------------------------------- CLI
-def quiet_libraries() -> None:
-    """INFO from this package; only warnings from orbax/absl (one line per file write)."""
-    from absl import logging as absl_logging
-
-    absl_logging.set_verbosity(absl_logging.WARNING)
-    logging.getLogger("absl").setLevel(logging.WARNING)
-    cli_logging.setup(force=True)
-    for name in ("orbax", "jax._src.xla_bridge"):
-        logging.getLogger(name).setLevel(logging.WARNING)
-
-
 def _exit(code: int, several: bool, cause: BaseException) -> None:
     """Exit with `code`. One process of several exits at once (os._exit): jax's exit hook
     would wait up to 5 minutes for the others at a shutdown barrier, while they wait for

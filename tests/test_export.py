@@ -267,8 +267,8 @@ def workdir(tmp_path_factory):
     """A training workdir (config.json + best/ checkpoint of random parameters) on small
     generated windows, as cotdrive_jax.train leaves it, without training."""
     from cotdrive_jax import train
-    from cotdrive_jax.checkpoint import RunCheckpoints
     from cotdrive_jax.data import forecast_inputs
+    from cotdrive_jax.training.checkpoints import RunCheckpoints
     from tests.train_fixtures import TEXT_DIM, make_data
     from tests.train_fixtures import tiny_config as train_config
 

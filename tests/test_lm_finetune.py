@@ -157,6 +157,9 @@ def test_sft_lowers_loss_and_resumes_after_kill(tiny, tmp_path):
     assert [s for k, s, _ in _curve(killed) if k == "train"] == [1, 2, 3, 4]
     _run_cli(killed, model_dir, text, jax_cache=jax_cache)
     assert _curve(killed) == curve  # the same losses as the uninterrupted run, bit for bit
+    steps = [(k, s) for k, s, _ in _curve(killed)]
+    assert len(steps) == len(set(steps))  # no step logged twice
+    _same_tensors(full / finetune.STUDENT_DIR, killed / finetune.STUDENT_DIR)
 
     # a workdir of another config is refused, not silently mixed; the checkpoint is named
     with pytest.raises(SystemExit, match=r"another config or dataset: its checkpoint "
@@ -164,6 +167,16 @@ def test_sft_lowers_loss_and_resumes_after_kill(tiny, tmp_path):
         finetune.train(tiny_config(model_dir, text, epochs=EPOCHS, lr=0.5), killed)
     _bad_workdirs_name_the_file_or_checkpoint(tiny_config(model_dir, text, epochs=EPOCHS),
                                               killed)
+
+
+def _same_tensors(a, b):
+    """The two student folders hold the same parameters, bit for bit."""
+    from safetensors.numpy import load_file
+
+    x, y = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
+    assert sorted(x) == sorted(y)
+    for name in x:
+        np.testing.assert_array_equal(x[name], y[name], err_msg=name)
 
 
 def _bad_workdirs_name_the_file_or_checkpoint(config, workdir):
@@ -255,11 +268,13 @@ def test_config_errors_name_the_field(tiny, tmp_path):
 
 def test_a_non_finite_loss_names_the_batch_and_keeps_what_was_written(tiny, tmp_path,
                                                                       monkeypatch):
+    from cotdrive_jax.training.checkpoints import RunCheckpoints
+
     model_dir, text = tiny
     real = finetune.make_steps
 
-    def nan_at_step_2(loss_fn, tx):
-        _, eval_step = real(loss_fn, tx)
+    def nan_at_step_2(loss_fn, tx, **kw):
+        _, eval_step = real(loss_fn, tx, **kw)
         calls = []
 
         def train_step(params, opt_state, batch):  # no compile: only the loop is tested
@@ -274,11 +289,13 @@ def test_a_non_finite_loss_names_the_batch_and_keeps_what_was_written(tiny, tmp_
     config = tiny_config(model_dir, text, ckpt_every=1, eval_at_start=False)
     config.data.val_split = ""
     work = tmp_path / "nan"
-    with pytest.raises(FloatingPointError, match=r"step 2 \(epoch 0, batch 1\): loss is nan "
-                                                 r"on the examples .*train.jsonl:\d+\).*"
-                                                 r"last checkpoint is .*checkpoints \(step 1\)"):
+    with pytest.raises(FloatingPointError, match=r"non-finite loss at step 2 \(epoch 0, "
+                                                 r"batch 1: the examples .*train.jsonl:\d+\)"
+                                                 r"\): loss=nan.*the newest checkpoint in "
+                                                 r".*checkpoints \(step 1\) is the last good"):
         finetune.train(config, work)
-    assert [r["step"] for r in read_jsonl(work / "metrics.jsonl")] == [1]
-    ckpts = finetune.Checkpoints(work / "checkpoints")
-    assert ckpts.latest() == 1 and ckpts.meta(1)["step"] == 1  # the save in flight landed
+    recs = read_jsonl(work / "metrics.jsonl")
+    assert [(r["kind"], r["step"]) for r in recs] == [("train", 1), ("error", 2)]
+    ckpts = RunCheckpoints(work, flat=True)
+    assert ckpts.latest_step() == 1 and ckpts.meta(1)["step"] == 1  # the save in flight landed
     ckpts.close()

@@ -47,8 +47,8 @@ def make_data(root: Path) -> Path:
 def folder(tmp_path_factory):
     """(data root, pretrained folder, evaluate --workdir's report, where the workdir went)."""
     from cotdrive_jax import evaluate, pretrained, train
-    from cotdrive_jax.checkpoint import RunCheckpoints
     from cotdrive_jax.data import forecast_inputs
+    from cotdrive_jax.training.checkpoints import RunCheckpoints
 
     root = tmp_path_factory.mktemp("pretrained")
     data = make_data(root / "data")

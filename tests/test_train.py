@@ -147,7 +147,7 @@ def event_tags(logdir: Path) -> set[str]:
 def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, train_data, compile_cache,
                                                   monkeypatch):
     from cotdrive_jax import train
-    from cotdrive_jax.checkpoint import RunCheckpoints
+    from cotdrive_jax.training.checkpoints import RunCheckpoints
 
     real = train.forecast_inputs.batch_fields
     calls = {"n": 0}

@@ -67,8 +67,8 @@ def tiny_workdir(root: Path, workdir: Path) -> Path:
     initial parameters are saved as train.py saves its best checkpoint (config.json +
     best/), which restores the same way and keeps this test under a minute."""
     from cotdrive_jax import train
-    from cotdrive_jax.checkpoint import RunCheckpoints
     from cotdrive_jax.data import forecast_inputs
+    from cotdrive_jax.training.checkpoints import RunCheckpoints
 
     c = train.load_config(f"{REPO / 'configs' / 'sumo_highway.py'}:tiny")
     c.data.windows, c.data.text = str(root / "windows"), str(root / "text")

@@ -27,7 +27,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
 
     from cotdrive_jax.export.workdir import ParityError, export_workdir
-    from cotdrive_jax.train import quiet_libraries
+    from cotdrive_jax.forecaster_setup import quiet_libraries
 
     quiet_libraries()
     try:

@@ -20,12 +20,19 @@ import json
 import shutil
 from pathlib import Path
 
+import jax
 import numpy as np
 import torch
+from flax import nnx
+from safetensors.torch import save as safetensors_bytes
 
+from cotdrive_jax import pretrained as pretrained_lib
+from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.export import convert
 from cotdrive_jax.export import torch_model as tm
+from cotdrive_jax.forecaster_setup import data_folders, restore_model
 from cotdrive_jax.io_utils import atomic_dir, write_json
+from cotdrive_jax.metrics import ForecastMetrics, most_probable_trajectory, top_k_trajectories
 
 # fp32 parity: |torch - jax| <= ATOL + RTOL |jax| (the relative part is for the means, tens of
 # metres, where one float32 ulp is ~4e-6); tests/test_export.py holds the model to the same.
@@ -92,11 +99,8 @@ def random_windows(cfg, n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def verification_windows(config, n: int) -> tuple[dict, object | None, str]:
     """(arrays, task or None, description): n windows spread over the test split."""
-    from cotdrive_jax import train as train_lib
-    from cotdrive_jax.data import forecast_inputs
-
     try:
-        folders = train_lib.data_folders(config)
+        folders = data_folders(config)
         arrays = forecast_inputs.forecast_arrays(folders["windows"], folders["text"], "test",
                                                  slug=folders["slug"],
                                                  text_dim=config.model.text_dim)
@@ -111,10 +115,6 @@ def verification_windows(config, n: int) -> tuple[dict, object | None, str]:
 
 def verify(config, graphdef, params, rest, module, *, windows: int = 64) -> dict:
     """Run the JAX model and the twin on the same windows; the comparison report."""
-    import jax
-
-    from cotdrive_jax.data import forecast_inputs
-
     arrays, task, where = verification_windows(config, windows)
     fields = forecast_inputs.batch_fields(arrays)
     jax_out = jax.device_get(_jax_forward(graphdef, config)(params, rest, fields))
@@ -135,9 +135,6 @@ _FORWARDS: dict[str, object] = {}
 
 def _jax_forward(graphdef, config):
     """The JAX model's jitted forward, kept per model config (a rerun compiles nothing)."""
-    import jax
-    from flax import nnx
-
     key = json.dumps(convert.config_json(config), sort_keys=True)
     if key not in _FORWARDS:
         _FORWARDS[key] = jax.jit(lambda p, r, b: nnx.merge(graphdef, p, r)(b))
@@ -152,8 +149,6 @@ def _top_k(config) -> int:
 
 def _metrics(out: dict, arrays: dict, task, k: int) -> dict:
     """evaluate.py's metrics: the most probable mode, and the k most probable for min-k."""
-    from cotdrive_jax.metrics import ForecastMetrics, most_probable_trajectory, top_k_trajectories
-
     m = ForecastMetrics(task)
     pred = np.asarray(most_probable_trajectory(traj=out["traj"],
                                                mode_log_prob=out["mode_log_prob"]))
@@ -169,16 +164,12 @@ def export_workdir(workdir: str | Path | None, out: str | Path, *, which: str = 
     """Write the export folder `out` from `workdir`, or from the `pretrained` folder
     (cotdrive_jax/pretrained.py; workdir None), as the module docstring says; returns the
     report."""
-    from cotdrive_jax import evaluate
-
     _check_replaceable_export(Path(out))  # before the minutes of restoring and verifying
     if pretrained is not None:
-        from cotdrive_jax import pretrained as pretrained_lib
-
         config, graphdef, params, rest, info = pretrained_lib.restore(pretrained)
         where = {"pretrained": str(Path(pretrained).resolve())}
     else:
-        config, graphdef, params, rest, info = evaluate.restore_model(workdir, which=which)
+        config, graphdef, params, rest, info = restore_model(workdir, which=which)
         where = {"workdir": str(Path(workdir).resolve())}
     state = convert.torch_state_dict(params, config.model)
     module = tm.TorchForecaster(config.model)
@@ -199,8 +190,6 @@ def export_workdir(workdir: str | Path | None, out: str | Path, *, which: str = 
         "torch_version": torch.__version__,
         "num_parameters": int(sum(v.numel() for v in state.values())),
     }
-    from safetensors.torch import save as safetensors_bytes
-
     here = Path(__file__).parent
     with atomic_dir(out) as tmp:
         torch.save(state, tmp / "model.pt")

@@ -24,7 +24,7 @@ from flax import nnx
 from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.data.feature_tables import load_features
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL
-from cotdrive_jax.evaluate import restore_model
+from cotdrive_jax.forecaster_setup import restore_model
 from cotdrive_jax.view.data import (
     WindowStore,
     horizon_steps,
