@@ -25,10 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from cotdrive_jax import config_loader
+from cotdrive_jax.baselines import constant_velocity
 from cotdrive_jax.data import store
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, TaskSpec
+from cotdrive_jax.io_utils import write_json
 from cotdrive_jax.text.dialogue import annotation_future, annotation_maneuver
 from cotdrive_jax.text.facts import facts_from_split
+from cotdrive_jax.text.teachers import get_teacher
+from cotdrive_jax.text.teachers.analytic import with_default_map
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +125,6 @@ def _future_rmse(arrays, task, indices, facts, annotations) -> dict[str, dict[st
     """RMSE (m) of the annotation's Future points at each horizon, and of evaluate's
     constant-velocity baseline (baselines.constant_velocity: the very function the
     teacher's facts take their constant velocity from), over windows valid there."""
-    from cotdrive_jax.baselines import constant_velocity
 
     out = {}
     points = [annotation_future(a) for a in annotations]
@@ -189,11 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-cot", action="store_true", help="the single-turn variant")
     ap.add_argument("--json", type=Path, default=None, help="also write the report here")
     args = ap.parse_args(argv)
-    from cotdrive_jax.text.teachers import get_teacher
 
     task = store.task_from_meta(store.load_meta(args.windows))
     arrays = store.load_split(args.windows, args.split)
-    from cotdrive_jax.text.teachers.analytic import with_default_map
 
     # The analytic teacher gets map=<--windows> where the windows have a lanelet map
     # (CommonRoad), as in build_dataset; --option map=False: the history-only teacher.
@@ -204,7 +205,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     report.update(windows_dir=str(args.windows), split=args.split)
     print(format_report(report))
     if args.json is not None:
-        from cotdrive_jax.io_utils import write_json
 
         write_json(args.json, {k: (v.to_dict() if isinstance(v, Agreement) else v)
                                for k, v in report.items()})
