@@ -50,8 +50,11 @@ def test_deferred_imports_say_why():
     for path in MODULES:
         lines = path.read_text().splitlines()
         for node, name in _function_imports(ast.parse("\n".join(lines))):
-            here, above = lines[node.lineno - 1], lines[node.lineno - 2].strip()
-            if "#" not in here and not above.startswith("#"):
+            # The reason sits on the import's line or above its block of imports.
+            first = node.lineno - 1
+            while first > 0 and lines[first - 1].strip().startswith(("import ", "from ")):
+                first -= 1
+            if "#" not in lines[node.lineno - 1] and not lines[first - 1].strip().startswith("#"):
                 silent.append(f"{_rel(path)}:{node.lineno} defers `{name}` without a reason")
     assert not silent, "\n".join(silent)
 

@@ -70,6 +70,7 @@ def get_config(arg: str | None = None) -> ConfigDict:
     c.train.remat = True  # recompute each layer in the backward pass (memory)
     c.train.loss_chunk = 256  # positions per output-head chunk (memory)
     c.train.seed = 0
+    c.train.devices = 1  # data-parallel over the first N devices (0: every device)
     c.train.max_steps = -1  # > 0: stop after this many steps (budget); schedule unchanged
     c.train.ckpt_every = 50  # steps (and at every epoch end and at the last step)
     c.train.max_to_keep = 2

@@ -26,6 +26,7 @@ from cotdrive_jax.data.audit import LeakageCheck
 from cotdrive_jax.data.readers import iter_source, merge_meta, merge_tables
 from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, RecordingStats, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task, window_schema
+from cotdrive_jax.data.tfds_builders import build_tfds as build
 from cotdrive_jax.data.track_spill import MEMORY_ROWS, TrackSpill
 from cotdrive_jax.data.tracks import TrackError, TrackTable
 from cotdrive_jax.data.windows import label_counts, make_windows, split_windows, window_span_s
@@ -159,7 +160,6 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
             "version": __version__,
         }
         if build_tfds:
-            from cotdrive_jax.data.tfds_builders import build_tfds as build
 
             build(tmp, task=spec, **({"shard_windows": shard_windows} if shard_windows
                                      else {}))

@@ -13,6 +13,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cotdrive_jax.export.workdir import ParityError, export_workdir
+from cotdrive_jax.forecaster_setup import quiet_libraries
+
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m cotdrive_jax.export",
@@ -26,8 +29,6 @@ def main(argv=None) -> None:
     p.add_argument("--windows", type=int, default=64, help="test windows to verify on")
     args = p.parse_args(argv)
 
-    from cotdrive_jax.export.workdir import ParityError, export_workdir
-    from cotdrive_jax.forecaster_setup import quiet_libraries
 
     quiet_libraries()
     try:
