@@ -21,12 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from cotdrive_jax import __version__, cli_logging, config_loader
-from cotdrive_jax.data import duplicates, store
+from cotdrive_jax.data import duplicates, store, tfds_builders
 from cotdrive_jax.data.audit import LeakageCheck
 from cotdrive_jax.data.readers import iter_source, merge_meta, merge_tables
 from cotdrive_jax.data.splits import DEFAULT_FRACTIONS, RULES, RecordingStats, plan_splits
 from cotdrive_jax.data.tasks import LATERAL, LONGITUDINAL, SPLITS, get_task, window_schema
-from cotdrive_jax.data.tfds_builders import build_tfds as build
 from cotdrive_jax.data.track_spill import MEMORY_ROWS, TrackSpill
 from cotdrive_jax.data.tracks import TrackError, TrackTable
 from cotdrive_jax.data.windows import label_counts, make_windows, split_windows, window_span_s
@@ -161,8 +160,8 @@ def prepare(*, source: str, path: str | Path, task: str, out: str | Path, seed: 
         }
         if build_tfds:
 
-            build(tmp, task=spec, **({"shard_windows": shard_windows} if shard_windows
-                                     else {}))
+            shards = {"shard_windows": shard_windows} if shard_windows else {}
+            tfds_builders.build_tfds(tmp, task=spec, **shards)
         store.save_meta(tmp, meta)  # last: a meta.json marks a complete directory
     return meta
 

@@ -38,6 +38,7 @@ runs the steps, validations and saves.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import os
@@ -232,8 +233,10 @@ class _Loop:
                                    or (plan.val_at_end and step == total)):
                 self.validate(state, step)
             if (plan.ckpt_every and step % plan.ckpt_every == 0) or epoch_end or step == total:
+                # A deep copy: an async save serialises later, after the next steps have
+                # added to meta["acc"] in place.
                 self.ckpts.save(step, state, task.iterator,
-                                {**task.checkpoint_meta(step), **meta})
+                                {**task.checkpoint_meta(step), **copy.deepcopy(meta)})
             if plan.kill_at_step and step == plan.kill_at_step:
                 # For the resume tests: die as a kill -9 would (the save may be in flight).
                 os.kill(os.getpid(), signal.SIGKILL)
