@@ -1,6 +1,6 @@
 """The language ablation on real traffic (NGSIM US-101 as CommonRoad): does F_s help?
 
-    python launch/language_ablation.py --data ../shared/data/ngsim-us101-commonroad \
+    python launch/language_ablation.py --data US101_SCENARIOS \
         --workdir runs/language_ablation --procs 2    # ~1.5 h on 2 cores, resumable
 
 Four variants of the paper-size forecaster (`configs/ngsim.py`, `--epochs` epochs), each
@@ -203,7 +203,7 @@ def run_all(jobs: list[tuple[str, dict]], spec: str, args) -> list[dict]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, default=None,
-                   help="CommonRoad folder (e.g. ../shared/data/ngsim-us101-commonroad)")
+                   help="folder of the NGSIM US-101 CommonRoad scenario files")
     p.add_argument("--windows", type=Path, default=None,
                    help="already prepared windows (instead of --data)")
     p.add_argument("--workdir", type=Path, required=True)
