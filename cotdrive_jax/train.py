@@ -182,6 +182,10 @@ class ForecasterTask(loop.TrainTask):
                 forecast_inputs.forecast_arrays(f["windows"], f["text"], "val", slug=f["slug"],
                                                 text_dim=c.model.text_dim),
                 int(c.eval.val_windows))
+            if len(self.val_arrays["text_valid"]) == 0:
+                raise ValueError(f"{f['windows']}: the val split has no windows, and "
+                                 f"validation (the best checkpoint) needs some: prepare "
+                                 f"more data")
             if jax.process_count() > 1:
                 _compile_validation(self.validator, state, self.val_arrays, self.mesh)
                 sharding_lib.sync("val_step_compiled")  # as for the train step
