@@ -11,7 +11,7 @@ import scipy.io as sio
 
 from cotdrive_jax.data import validate as V
 from cotdrive_jax.data.readers import cslstm_mat as C
-from cotdrive_jax.data.readers import read_highd, read_ngsim
+from cotdrive_jax.data.readers import cslstm_read, read_highd, read_ngsim
 from cotdrive_jax.data.resample import resample
 from cotdrive_jax.data.splits import assign_splits
 from cotdrive_jax.data.tasks import SPLITS
@@ -308,7 +308,7 @@ def _one_vehicle_file(path, local_y, local_x=18.0):
 def test_implausible_speeds_name_file_and_variable(tmp_path, ftps, hint):
     k = np.arange(60)
     ok = _one_vehicle_file(tmp_path / "ok" / "TestSet.mat", 100 + 4.0 * k)  # 40 ft/s
-    assert C.median_speed_ftps(C._read_one(ok, False)[0]) == (pytest.approx(40.0), 59)
+    assert C.median_speed_ftps(cslstm_read._read_one(ok, False)[0]) == (pytest.approx(40.0), 59)
     C.read_cslstm_mat(ok)
     bad = _one_vehicle_file(tmp_path / "TestSet.mat", 100 + ftps / 10 * k)
     with pytest.raises(TrackError) as e:
@@ -396,7 +396,7 @@ def test_import_lat_label_is_the_traj_label(tmp_path):
     in_traj = np.zeros(len(back), bool)
     for s in back.meta["cslstm_samples"].values():
         q = np.c_[V.track_key(s["recording"], s["agent"]), s["frame"]].astype(np.float64)
-        p = C._search_pairs(pairs, q)
+        p = cslstm_read._search_pairs(pairs, q)
         assert (p >= 0).all()
         np.testing.assert_array_equal(back["lat_label"][p], s["lat"] - 1)
         in_traj[p] = True

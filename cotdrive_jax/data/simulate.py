@@ -41,13 +41,12 @@ from cotdrive_jax.data import writers
 from cotdrive_jax.data.simulate_highway import HIGHWAY_RATE_HZ, lane_from_y, simulate_highway
 from cotdrive_jax.data.simulate_urban import URBAN_RATE_HZ, simulate_urban
 from cotdrive_jax.data.sumo_highway import HighwayDemand, carriageway_lane_ids, highd_image
-from cotdrive_jax.data.sumo_run import _centre, _renumber
 from cotdrive_jax.data.tracks import TrackTable
 from cotdrive_jax.io_utils import atomic_dir, write_json
 
 # The scenarios' names are reachable here too (`simulate.simulate_highway`, ...): the
 # notebooks, benches and tests use them through this module.
-__all__ = ["HIGHWAY_RATE_HZ", "URBAN_RATE_HZ", "_centre", "_renumber", "carriageway_lane_ids",
+__all__ = ["HIGHWAY_RATE_HZ", "URBAN_RATE_HZ", "carriageway_lane_ids",
            "highd_image", "lane_from_y", "main", "run_highway", "run_urban",
            "simulate_highway", "simulate_urban", "summary_line"]
 

@@ -24,8 +24,6 @@ from cotdrive_jax.data.readers.cslstm_export import SPLIT_RULES, export_cslstm_m
 from cotdrive_jax.data.readers.cslstm_format import ID_MAP, SPLIT_FILES
 from cotdrive_jax.data.readers.cslstm_labels import infer_lanes_from_bands
 from cotdrive_jax.data.readers.cslstm_read import (
-    _read_one,
-    _search_pairs,
     median_speed_ftps,
     read_cslstm_mat,
 )
@@ -33,7 +31,7 @@ from cotdrive_jax.data.splits import DEFAULT_FRACTIONS
 from cotdrive_jax.data.tracks import TrackError
 
 # The tests reach the reader's and the exporter's names through this module (`C.X`).
-__all__ = ["ID_MAP", "SPLIT_FILES", "_read_one", "_search_pairs", "export_cslstm_mat",
+__all__ = ["ID_MAP", "SPLIT_FILES", "export_cslstm_mat",
            "infer_lanes_from_bands", "main", "median_speed_ftps", "read_cslstm_mat"]
 
 
