@@ -540,9 +540,9 @@ def test_lane_from_y_and_centre():
     assert list(S.lane_from_y(np.array([-1.0, -4.0, -8.0, -12.0, -20.0, 5.0]), marks)) == [
         3, 2, 1, 0, 0, 3]
     # SUMO angle 90 = east: the centre lies half a length behind the front bumper.
-    xc, yc, h = run._centre(np.array([10.0]), np.array([0.0]), np.array([90.0]), np.array([4.0]))
+    xc, yc, h = run.box_centre(np.array([10.0]), np.array([0.0]), np.array([90.0]), np.array([4.0]))
     assert np.allclose([xc[0], yc[0], h[0]], [8.0, 0.0, 0.0])
-    xc, yc, h = run._centre(np.array([0.0]), np.array([10.0]), np.array([0.0]), np.array([4.0]))
+    xc, yc, h = run.box_centre(np.array([0.0]), np.array([10.0]), np.array([0.0]), np.array([4.0]))
     assert np.allclose([xc[0], yc[0], h[0]], [0.0, 8.0, np.pi / 2])  # north
 
 
@@ -550,7 +550,7 @@ def test_renumber_by_first_appearance_then_sumo_id():
     # Rows sorted by (SUMO id, frame): v7 appears first, v3 and v9 tie at frame 5.
     sid = np.array([3, 3, 7, 7, 7, 9])
     frame = np.array([5, 6, 2, 3, 4, 5])
-    agent, uniq, new_id = run._renumber(sid, frame)
+    agent, uniq, new_id = run.renumber(sid, frame)
     assert agent.tolist() == [2, 2, 1, 1, 1, 3]
     assert dict(zip(uniq.tolist(), new_id.tolist(), strict=True)) == {7: 1, 3: 2, 9: 3}
 

@@ -62,17 +62,17 @@ from cotdrive_jax.data.sumo_run import (
     SECTION_POI,
     SECTION_POI_MARGIN_M,
     STEP_S,
-    _append_rows,
-    _check_sumo,
-    _finish_meta,
-    _num_frames,
-    _raw_arrays,
-    _renumber,
-    _seeds,
-    _simulate_in_workdir,
-    _step_simulation,
-    _table_columns,
-    _Vars,
+    SubscribedVars,
+    append_rows,
+    check_sumo,
+    finish_meta,
+    num_frames,
+    raw_arrays,
+    renumber,
+    seed_generators,
+    simulate_in_workdir,
+    step_simulation,
+    table_columns,
 )
 from cotdrive_jax.data.tracks import AgentType, TrackTable
 
@@ -133,7 +133,7 @@ def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = 
     the plain SUMO inputs into (nodes, edges, connections, routes, config). Counts and
     parameters are in the table's meta.
     """
-    _check_sumo()
+    check_sumo()
     layout = layout or HighwayLayout(lanes=lanes, on_ramp=on_ramp,
                                         both_directions=both_directions,
                                         opposite_lanes=opposite_lanes,
@@ -141,8 +141,8 @@ def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = 
     demand = demand or HighwayDemand()
     opposite_demand = (opposite_demand or demand) if layout.both_directions else None
     # Direction 2 draws from the first two streams, as the single carriageway always did.
-    rng_routes, rng_events, rng_routes_1, rng_events_1 = _seeds(seed, 4)
-    n_frames = _num_frames(minutes, HIGHWAY_RATE_HZ)
+    rng_routes, rng_events, rng_routes_1, rng_events_1 = seed_generators(seed, 4)
+    n_frames = num_frames(minutes, HIGHWAY_RATE_HZ)
     n_warm = max(1, int(round(warmup_s / STEP_S)))
     # Frame f (1-based) is the state after step n_warm + f - 2 (0-based), i.e. at time
     # n_warm * STEP_S + (f - 1) / rate.
@@ -161,7 +161,7 @@ def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = 
             layout, demand, end, rng_routes, work, opposite_demand=opposite_demand,
             opposite_rng=rng_routes_1 if layout.both_directions else None))
 
-    (raw, sizes, stats), route_summary, wall = _simulate_in_workdir(
+    (raw, sizes, stats), route_summary, wall = simulate_in_workdir(
         "highway", inputs, lambda cmd: _run_highway(cmd, layout, n_warm, n_steps, events,
                                                     progress),
         seed=seed, total_s=total_s, lanechange_duration=lanechange_duration,
@@ -169,7 +169,7 @@ def simulate_highway(minutes: float, seed: int, lanes: int = 3, on_ramp: bool = 
         keep_names=("highway.nod.xml", "highway.edg.xml", "highway.con.xml",
                     "highway.rou.xml", "highway.sumocfg"))
     table, lane_index = _highway_table(raw, sizes, layout, recording)
-    _finish_meta(table, _highway_counts(table, lane_index, layout), stats, route_summary, {
+    finish_meta(table, _highway_counts(table, lane_index, layout), stats, route_summary, {
         "scenario": "highway", "minutes": minutes, "seed": int(seed), "lanes": layout.lanes,
         "on_ramp": layout.on_ramp, "both_directions": layout.both_directions,
         "warmup_s": warmup_s, "recording": recording,
@@ -201,7 +201,7 @@ def _run_highway(cmd, layout: HighwayLayout, n_warm: int, n_steps: int,
     actions: list[tuple[int, str, str, float]] = []  # (step, kind, vid, value)
     stats = {"colliding_vehicles": 0, "teleports": 0, "slowdown_events": 0}
 
-    def record(ls, v: _Vars, step: int) -> None:
+    def record(ls, v: SubscribedVars, step: int) -> None:
         nonlocal actions
         frame = step - n_warm + 2
         if pending and pending[0].step <= step:
@@ -217,10 +217,10 @@ def _run_highway(cmd, layout: HighwayLayout, n_warm: int, n_steps: int,
             actions = _due_actions(ls, actions, step)
         if frame >= 1:
             # Front bumper in the section (the view holds every vehicle there).
-            _append_rows(rows, ls.poi.getContextSubscriptionResults(SECTION_POI), frame, v,
+            append_rows(rows, ls.poi.getContextSubscriptionResults(SECTION_POI), frame, v,
                          x_range=(lo, hi))
 
-    sizes = _step_simulation(cmd, n_steps, "highway", progress, stats, record,
+    sizes = step_simulation(cmd, n_steps, "highway", progress, stats, record,
                              view=_section_view(layout))
     return rows, sizes, stats
 
@@ -279,7 +279,7 @@ def lane_from_y(y: np.ndarray, markings: list[float]) -> np.ndarray:
 def _highway_table(rows, sizes, layout: HighwayLayout,
                    recording: int) -> tuple[TrackTable, np.ndarray]:
     """(table, SUMO lane index per table row: 0 = its carriageway's rightmost lane)."""
-    a = _raw_arrays(rows, sizes)
+    a = raw_arrays(rows, sizes)
     sid, frame, length = a["sid"], a["frame"], a["length"]
     direction = layout.direction_of(a["yc"])
     xl, yl, hl = layout.to_local(direction, a["xc"], a["yc"], a["heading"])
@@ -295,7 +295,7 @@ def _highway_table(rows, sizes, layout: HighwayLayout,
     first_run_id = np.maximum.accumulate(np.where(first_run, run_id, 0))
     order = order[run_id == first_run_id]
     # highD-style ids: 1.. in order of first appearance (then SUMO departure order).
-    agent, uniq, new_id = _renumber(sid[order], frame[order])
+    agent, uniq, new_id = renumber(sid[order], frame[order])
     by_agent = np.lexsort((frame[order], agent))  # the table's row order
     order, agent = order[by_agent], agent[by_agent]
     d_o = direction[order]
@@ -313,7 +313,7 @@ def _highway_table(rows, sizes, layout: HighwayLayout,
         "speed_limit_mps": layout.speed_limit,
     }
     if not layout.both_directions:
-        cols_out = _table_columns(
+        cols_out = table_columns(
             a, order, agent, recording, HIGHWAY_RATE_HZ,
             x=a["xc"][order] - lo, lane=lane_index,
             lane_sign=np.full(len(order), -1, np.int8), agent_type=kind,
@@ -331,7 +331,7 @@ def _highway_table(rows, sizes, layout: HighwayLayout,
         x_img = a["xc"][order] - lo
         y_img = img.y_top - a["yc"][order]
         ids = {d: np.asarray(carriageway_lane_ids(layout, d)) for d in (1, 2)}
-        cols_out = _table_columns(
+        cols_out = table_columns(
             a, order, agent, recording, HIGHWAY_RATE_HZ,
             x=np.where(d1, -x_img, x_img), y=np.where(d1, y_img, -y_img),
             heading=hl[order],

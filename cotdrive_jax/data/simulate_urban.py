@@ -22,17 +22,17 @@ import numpy as np
 from cotdrive_jax.data import sumo_scenarios as sc
 from cotdrive_jax.data.sumo_run import (
     STEP_S,
-    _append_rows,
-    _check_sumo,
-    _finish_meta,
-    _num_frames,
-    _raw_arrays,
-    _renumber,
-    _seeds,
-    _simulate_in_workdir,
-    _step_simulation,
-    _table_columns,
-    _Vars,
+    SubscribedVars,
+    append_rows,
+    check_sumo,
+    finish_meta,
+    num_frames,
+    raw_arrays,
+    renumber,
+    seed_generators,
+    simulate_in_workdir,
+    step_simulation,
+    table_columns,
 )
 from cotdrive_jax.data.sumo_urban import UrbanDemand, UrbanLayout, write_urban_routes
 from cotdrive_jax.data.tracks import AgentType, TrackTable
@@ -58,12 +58,12 @@ def simulate_urban(minutes: float, seed: int, *, warmup_s: float = 60.0, recordi
     demand are sized so it should not fire (see `counts["teleports"]`); it is a guard
     against a rare lock-up freezing the rest of a long recording.
     """
-    _check_sumo()
+    check_sumo()
     layout = layout or UrbanLayout()
     demand = demand or UrbanDemand()
-    (rng_routes,) = _seeds(seed, 1)
+    (rng_routes,) = seed_generators(seed, 1)
     stride = int(round(1.0 / (URBAN_RATE_HZ * STEP_S)))
-    n_frames = _num_frames(minutes, URBAN_RATE_HZ)
+    n_frames = num_frames(minutes, URBAN_RATE_HZ)
     n_warm = max(1, int(round(warmup_s / STEP_S)))
     n_steps = n_warm + (n_frames - 1) * stride  # frame 1 after step n_warm - 1
     total_s = n_steps * STEP_S
@@ -72,7 +72,7 @@ def simulate_urban(minutes: float, seed: int, *, warmup_s: float = 60.0, recordi
         net = sc.write_urban_network(layout, work)
         return (net, *write_urban_routes(layout, demand, end, rng_routes, work))
 
-    (raw, sizes, stats), route_summary, wall = _simulate_in_workdir(
+    (raw, sizes, stats), route_summary, wall = simulate_in_workdir(
         "urban", inputs, lambda cmd: _run_urban(cmd, n_warm, n_steps, stride, progress),
         seed=seed, total_s=total_s, lanechange_duration=lanechange_duration,
         extra_args=("--pedestrian.model", "striping",
@@ -89,7 +89,7 @@ def simulate_urban(minutes: float, seed: int, *, warmup_s: float = 60.0, recordi
         c = int(np.sum(typ == int(t)))
         if c:
             counts[t.name.lower()] = c
-    _finish_meta(table, counts, stats, route_summary, {
+    finish_meta(table, counts, stats, route_summary, {
         "scenario": "urban", "minutes": minutes, "seed": int(seed),
         "warmup_s": warmup_s, "recording": recording, "step_s": STEP_S,
         "lanechange_duration_s": lanechange_duration, "time_to_teleport_s": time_to_teleport_s,
@@ -102,25 +102,25 @@ def _run_urban(cmd, n_warm: int, n_steps: int, stride: int, progress: bool):
     rows: list[tuple] = []
     stats = {"colliding_vehicles": 0, "teleports": 0}
 
-    def record(ls, v: _Vars, step: int) -> None:
+    def record(ls, v: SubscribedVars, step: int) -> None:
         k = step - (n_warm - 1)
         if k >= 0 and k % stride == 0:
             frame = k // stride + 1
-            _append_rows(rows, ls.vehicle.getAllSubscriptionResults(), frame, v)
-            _append_rows(rows, ls.person.getAllSubscriptionResults(), frame, v,
+            append_rows(rows, ls.vehicle.getAllSubscriptionResults(), frame, v)
+            append_rows(rows, ls.person.getAllSubscriptionResults(), frame, v,
                          accel=False)
 
-    sizes = _step_simulation(cmd, n_steps, "urban", progress, stats, record, persons=True)
+    sizes = step_simulation(cmd, n_steps, "urban", progress, stats, record, persons=True)
     return rows, sizes, stats
 
 
 def _urban_table(rows, sizes, recording: int) -> TrackTable:
-    a = _raw_arrays(rows, sizes)
+    a = raw_arrays(rows, sizes)
     sid, frame = a["sid"], a["frame"]
     typ = np.array([int(URBAN_TYPE.get(sizes[s][2], AgentType.UNKNOWN)) for s in sid], np.int8)
     order = np.lexsort((frame, sid))
     s_o, f_o = sid[order], frame[order]
-    agent, uniq, new_id = _renumber(s_o, f_o)
+    agent, uniq, new_id = renumber(s_o, f_o)
     speed = a["speed"][order]
     accel = a["accel"][order]
     # Persons: acceleration from speed differences at the recording rate.
@@ -129,7 +129,7 @@ def _urban_table(rows, sizes, recording: int) -> TrackTable:
         same_prev = np.r_[False, (s_o[1:] == s_o[:-1]) & (f_o[1:] == f_o[:-1] + 1)]
         dv = np.r_[0.0, np.diff(speed)] * URBAN_RATE_HZ
         accel = np.where(miss, np.where(same_prev, dv, 0.0), accel)
-    cols_out = _table_columns(a, order, agent, recording, URBAN_RATE_HZ, accel=accel,
+    cols_out = table_columns(a, order, agent, recording, URBAN_RATE_HZ, accel=accel,
                               agent_type=typ[order])
     prefix = {True: "p", False: "v"}
     sumo_ids = {int(new_id[i]): prefix[sizes[int(u)][2] == "pedestrian"] + str(int(u))

@@ -6,10 +6,10 @@ come from subscriptions, fetched in one call: urban subscribes every vehicle and
 highway one context subscription of a point of interest at the measurement section
 (the vehicles in view only; the rest of the road costs nothing to fetch).
 
-`_simulate_in_workdir` writes a scenario's inputs into a temporary folder and runs it;
-`_step_simulation` steps it, subscribing every departing agent (or the vehicles in a
-view); `_append_rows` records (frame, id, x, y, speed, accel, angle) rows, and
-`_raw_arrays` / `_renumber` / `_table_columns` turn them into TrackTable columns: box
+`simulate_in_workdir` writes a scenario's inputs into a temporary folder and runs it;
+`step_simulation` steps it, subscribing every departing agent (or the vehicles in a
+view); `append_rows` records (frame, id, x, y, speed, accel, angle) rows, and
+`raw_arrays` / `renumber` / `table_columns` turn them into TrackTable columns: box
 centres (SUMO reports the front bumper; we move back by half the length along the
 heading), heading = radians(90 - SUMO angle), ids 1.. in order of first appearance.
 simulate_highway.py and simulate_urban.py are the two scenarios built on these.
@@ -65,7 +65,7 @@ class _Session:
         return False
 
 
-def _seeds(seed: int, n: int) -> list[np.random.Generator]:
+def seed_generators(seed: int, n: int) -> list[np.random.Generator]:
     if int(seed) < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     return [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(n)]
@@ -75,7 +75,7 @@ def _num_id(sumo_id: str) -> int:
     return int(sumo_id[1:])
 
 
-def _centre(xf, yf, angle_deg, length):
+def box_centre(xf, yf, angle_deg, length):
     heading = np.deg2rad(90.0 - np.asarray(angle_deg, np.float64))
     heading = (heading + np.pi) % (2 * np.pi) - np.pi
     xc = xf - 0.5 * length * np.cos(heading)
@@ -88,7 +88,7 @@ def _progress(total: int, desc: str, enabled: bool):
                 file=sys.stderr, dynamic_ncols=True)
 
 
-class _Vars(NamedTuple):
+class SubscribedVars(NamedTuple):
     """libsumo variable ids of the subscribed values."""
 
     pos: int
@@ -105,9 +105,9 @@ SECTION_POI = "measurement_section"
 SECTION_POI_MARGIN_M = 5.0
 
 
-def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
+def step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
                      stats: dict[str, int],
-                     record: Callable[[Any, _Vars, int], None], *,
+                     record: Callable[[Any, SubscribedVars, int], None], *,
                      persons: bool = False,
                      view: tuple[float, float, float] | None = None
                      ) -> dict[int, tuple[float, float, str]]:
@@ -124,7 +124,7 @@ def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
     sizes: dict[int, tuple[float, float, str]] = {}
     with _Session(cmd) as ls:
         tc = ls.constants
-        v = _Vars(tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ANGLE)
+        v = SubscribedVars(tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ANGLE)
         veh, per, sim = ls.vehicle, ls.person, ls.simulation
         vwant = (v.pos, v.speed, v.acc, v.angle)
         pwant = (v.pos, v.speed, v.angle)
@@ -157,7 +157,7 @@ def _step_simulation(cmd: list[str], n_steps: int, desc: str, progress: bool,
     return sizes
 
 
-def _append_rows(rows: list[tuple], results: dict, frame: int, v: _Vars, *,
+def append_rows(rows: list[tuple], results: dict, frame: int, v: SubscribedVars, *,
                  accel: bool = True, x_range: tuple[float, float] | None = None) -> None:
     """Append (frame, id, x, y, speed, accel, angle) per subscribed agent.
 
@@ -173,7 +173,7 @@ def _append_rows(rows: list[tuple], results: dict, frame: int, v: _Vars, *,
                          d[angle]))
 
 
-def _raw_arrays(rows: list[tuple], sizes: dict) -> dict[str, np.ndarray]:
+def raw_arrays(rows: list[tuple], sizes: dict) -> dict[str, np.ndarray]:
     """The recorded rows as arrays, plus each row's size and box centre."""
     names = ("frame", "sid", "xf", "yf", "speed", "accel", "angle")
     arr = np.array(rows, dtype=np.float64) if rows else np.zeros((0, len(names)))
@@ -182,11 +182,11 @@ def _raw_arrays(rows: list[tuple], sizes: dict) -> dict[str, np.ndarray]:
     a["frame"] = a["frame"].astype(np.int64)
     a["length"] = np.array([sizes[s][0] for s in a["sid"]], np.float64)
     a["width"] = np.array([sizes[s][1] for s in a["sid"]], np.float64)
-    a["xc"], a["yc"], a["heading"] = _centre(a["xf"], a["yf"], a["angle"], a["length"])
+    a["xc"], a["yc"], a["heading"] = box_centre(a["xf"], a["yf"], a["angle"], a["length"])
     return a
 
 
-def _renumber(sid: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+def renumber(sid: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                            np.ndarray]:
     """(agent ids, unique SUMO ids, their new ids): 1.. in order of first appearance.
 
@@ -199,9 +199,9 @@ def _renumber(sid: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return new_id[np.searchsorted(uniq, sid)], uniq, new_id
 
 
-def _table_columns(a: dict[str, np.ndarray], order: np.ndarray, agent: np.ndarray,
+def table_columns(a: dict[str, np.ndarray], order: np.ndarray, agent: np.ndarray,
                    recording: int, rate: float, **override) -> dict[str, np.ndarray]:
-    """TrackTable columns of rows `order` of `_raw_arrays` output; `override` replaces.
+    """TrackTable columns of rows `order` of `raw_arrays` output; `override` replaces.
 
     Defaults: box-centre x, y and heading, SUMO speed and acceleration, lane unknown
     (-1, lane_sign 0), t = frame / rate (as the readers).
@@ -228,21 +228,21 @@ def _table_columns(a: dict[str, np.ndarray], order: np.ndarray, agent: np.ndarra
     return cols
 
 
-def _check_sumo() -> None:
+def check_sumo() -> None:
     """A clear error now when SUMO's binaries or libsumo are missing."""
     for tool in ("netconvert", "sumo"):
         sc.find_binary(tool)
     sc.import_libsumo()
 
 
-def _num_frames(minutes: float, rate_hz: float) -> int:
+def num_frames(minutes: float, rate_hz: float) -> int:
     n_frames = int(round(minutes * 60.0 * rate_hz))
     if n_frames < 1:
         raise ValueError(f"minutes={minutes} records no frame")
     return n_frames
 
 
-def _simulate_in_workdir(scenario: str, write_inputs: Callable[[Path, float], tuple],
+def simulate_in_workdir(scenario: str, write_inputs: Callable[[Path, float], tuple],
                          run: Callable[[list[str]], Any], *, seed: int, total_s: float,
                          lanechange_duration: float, extra_args: tuple[str, ...] = (),
                          keep_inputs: str | Path | None,
@@ -266,7 +266,7 @@ def _simulate_in_workdir(scenario: str, write_inputs: Callable[[Path, float], tu
     return result, route_summary, time.perf_counter() - t_wall
 
 
-def _finish_meta(table: TrackTable, counts: dict, stats: dict, route_summary: dict,
+def finish_meta(table: TrackTable, counts: dict, stats: dict, route_summary: dict,
                  params: dict, total_s: float, duration_s: float, wall: float, *,
                  warmup_s: float) -> None:
     """Counts (table's, then the run's, then the routes'), parameters and timings.
