@@ -87,6 +87,21 @@ def time_train_steps(step, state, batches: list, rng, repeats: int):
     return state, first_loss, seconds, times
 
 
+def compile_forward(graphdef, state, infer_batches: list, mesh):
+    """(the jitted forward, its compiled program, params, rest, the inference batches on
+    the mesh, compile seconds): the inference half of the JAX bench and the device bench."""
+
+    @jax.jit
+    def forward(p, r, batch):
+        return nnx.merge(graphdef, p, r)(batch)
+
+    ib = [sharding.shard_batch(b, mesh) for b in infer_batches]
+    p, r = state["params"], state["rest"]
+    c0 = time.perf_counter()
+    fcomp = forward.lower(p, r, ib[0]).compile()
+    return forward, fcomp, p, r, ib, time.perf_counter() - c0
+
+
 def jax_dtype(cfg, job, batches, work: Path) -> dict:
     """The JAX measurements at one compute dtype (see bench/forecaster.py's docstring)."""
     rss0 = rss_mib()
@@ -105,15 +120,8 @@ def jax_dtype(cfg, job, batches, work: Path) -> dict:
                                                                job["repeats"])
     train_peak = peak_rss_mib() - rss0
 
-    @jax.jit
-    def forward(p, r, batch):
-        return nnx.merge(graphdef, p, r)(batch)
-
-    ib = [sharding.shard_batch(b, mesh) for b in batches["infer"]]
-    p, r = state["params"], state["rest"]
-    c0 = time.perf_counter()
-    fcomp = forward.lower(p, r, ib[0]).compile()
-    infer_compile = time.perf_counter() - c0
+    forward, fcomp, p, r, ib, infer_compile = compile_forward(graphdef, state,
+                                                              batches["infer"], mesh)
     fcost = fcomp.cost_analysis()
     fcost = fcost[0] if isinstance(fcost, list) else fcost
     jax.block_until_ready(forward(p, r, ib[0]))

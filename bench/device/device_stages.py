@@ -22,10 +22,9 @@ import text_encoder as tb
 from device_models import minilm_folder, smollm2_folder
 from device_results import log
 from flax import nnx
-from forecaster_jax import jax_train_setup, time_train_steps
+from forecaster_jax import compile_forward, jax_train_setup, time_train_steps
 from forecaster_job import INFER_BATCH, INFER_BATCHES, TRAIN_BATCH, read_job, timed, write_job
 
-from cotdrive_jax import sharding
 from cotdrive_jax.configs import common as config_common
 from cotdrive_jax.data import forecast_inputs
 from cotdrive_jax.data.tasks import get_task
@@ -114,15 +113,8 @@ def forecaster_dtype(cfg, job: dict, batches: dict) -> dict:
     state, first_loss, train_s, train_times = time_train_steps(compiled, state, tb, rng,
                                                                   job["repeats"])
 
-    @jax.jit
-    def forward(p, r, batch):
-        return nnx.merge(graphdef, p, r)(batch)
-
-    ib = [sharding.shard_batch(b, mesh) for b in batches["infer"]]
-    p, r = state["params"], state["rest"]
-    c0 = time.perf_counter()
-    fcomp = forward.lower(p, r, ib[0]).compile()
-    compile_infer = time.perf_counter() - c0
+    _, fcomp, p, r, ib, compile_infer = compile_forward(graphdef, state, batches["infer"],
+                                                         mesh)
     jax.block_until_ready(fcomp(p, r, ib[0]))
 
     def run_infer():
