@@ -213,7 +213,7 @@ def student_stage(workdir: Path, text: Path, *, config: str, overrides: list[str
 
 def student_text_stage(workdir: Path, windows: Path, student: Path, teacher: Path, *,
                        limit: int, max_new_tokens: int, batch_size: int, encoder_dtype: str,
-                       dtype: str = "auto") -> tuple[Path, dict]:
+                       dtype: str = "auto", weights: str = "float") -> tuple[Path, dict]:
     """The student's annotations of `limit` test windows and their text features, in the
     text-dataset layout (lm.annotate). The windows are spread over those the teacher
     annotated (all of them unless --text-limit), so the two can be compared."""
@@ -222,7 +222,8 @@ def student_text_stage(workdir: Path, windows: Path, student: Path, teacher: Pat
     annotated = annotated_indices(teacher, "test")
     meta = annotate_windows(student=student, windows=windows, out=out, splits=("test",),
                             limit=limit, batch_size=batch_size, max_new_tokens=max_new_tokens,
-                            dtype=dtype, force=True, among={"test": annotated})
+                            dtype=dtype, weights=weights, force=True,
+                            among={"test": annotated})
     parsed = meta["counts"]["test"] - meta["failed"].get("test", 0)
     log.info("student text: %d test windows, %d parse as annotations, %s annotations/s -> %s",
              meta["counts"]["test"], parsed, meta["annotations_per_s"], out)
@@ -258,6 +259,9 @@ def main(argv=None) -> None:
                    help="text encoder dtype (auto: bf16 where the machine has native bf16)")
     p.add_argument("--student-dtype", default="auto", choices=DTYPE_CHOICES,
                    help="the student's annotation dtype (auto: as --encoder-dtype)")
+    p.add_argument("--student-weights", default="float", choices=("float", "int8"),
+                   help="int8: the student annotates with int8 weight-only matrices "
+                        "(cotdrive_jax.lm.int8; ~2x faster decoding on an AVX2 CPU)")
     config_loader.add_config_flags(p, default="sumo_highway", what="forecaster config")
     config_loader.add_config_flags(p, flag="--student-config", set_flag="--student-set",
                                    default="student_smollm2:main_job",
@@ -291,7 +295,8 @@ def main(argv=None) -> None:
     student_text, smeta = student_text_stage(
         workdir, windows, student, text, limit=args.student_windows,
         max_new_tokens=args.student_max_new_tokens, batch_size=args.student_batch_size,
-        encoder_dtype=args.encoder_dtype, dtype=args.student_dtype)
+        encoder_dtype=args.encoder_dtype, dtype=args.student_dtype,
+        weights=args.student_weights)
     sscore = bertscore_stage(workdir / "text" / "bertscore_student_vs_teacher.json",
                              student_text, text, label="student vs teacher annotations")
     sources = text_sources_stage(train_dir, teacher=text, student=student_text)

@@ -107,7 +107,7 @@ class StudentAnnotator:
     """Greedy annotations of scene facts by a student LM (batched, KV-cached)."""
 
     def __init__(self, folder: str | Path, *, dtype: str = "auto", batch_size: int = 16,
-                 max_new_tokens: int = 320, progress: bool = False):
+                 max_new_tokens: int = 320, progress: bool = False, weights: str = "float"):
 
         self.folder = Path(folder)
         self.model_id = model_id(self.folder)
@@ -116,13 +116,19 @@ class StudentAnnotator:
         self.tokenizer = load_tokenizer(self.folder)
         self.generator = Generator(model, pad_id=self.tokenizer.pad_token_id,
                                    eos_ids=eos_ids(self.tokenizer, cfg), dtype=dtype,
-                                   batch_size=batch_size)
+                                   batch_size=batch_size, weights=weights)
         self.max_new_tokens = int(max_new_tokens)
         self.progress = progress  # a decode-step bar per batch (a batch takes minutes)
         self.settings = {"dtype": dtype, "max_new_tokens": self.max_new_tokens,
                          "decoding": "greedy"}
+        # int8 weights give (slightly) different text: their own cache key (float keeps
+        # the key it always had)
+        quant = ""
+        if self.generator.weights != "float":
+            self.settings["weights"] = self.generator.weights
+            quant = f"+{self.generator.weights}"
         self.version = (f"student:{self.model_id}+{dialogue.prompts().version}"
-                        f"+greedy{self.max_new_tokens}")
+                        f"+greedy{self.max_new_tokens}{quant}")
 
     def generate(self, prompts: Sequence[str]) -> tuple[list[str], list[int]]:
         """(texts, new-token counts) of the student's replies to these user prompts."""
@@ -197,7 +203,8 @@ def _annotate_split(*, windows: Path, out: Path, split: str, task, annotator, li
 def annotate_windows(*, student: str | Path | None, windows: str | Path, out: str | Path,
                      splits: Sequence[str] = ("test",), limit: int | None = None,
                      batch_size: int = 16, max_new_tokens: int = 320,
-                     dtype: str = "auto", chunk: int = 64, drop_unparsed: bool = False,
+                     dtype: str = "auto", weights: str = "float", chunk: int = 64,
+                     drop_unparsed: bool = False,
                      force: bool = False, progress: bool = True, annotator=None,
                      among: dict[str, Sequence[int]] | None = None) -> dict:
     """Annotate the windows' splits with the student; returns meta.json.
@@ -213,7 +220,7 @@ def annotate_windows(*, student: str | Path | None, windows: str | Path, out: st
     if annotator is None:
         annotator = StudentAnnotator(student_folder(student), dtype=dtype,
                                      batch_size=batch_size, max_new_tokens=max_new_tokens,
-                                     progress=progress)
+                                     progress=progress, weights=weights)
     load_s = time.perf_counter() - t_load
     request = {"windows": str(windows.resolve()), "windows_fingerprint":
                windows_fingerprint(windows), "teacher": f"student:{annotator.model_id}",
@@ -258,6 +265,9 @@ def main(argv=None) -> None:
     p.add_argument("--max-new-tokens", type=int, default=320)
     p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
                    help="student compute dtype (auto: bf16 where the machine has native bf16)")
+    p.add_argument("--weights", default="float", choices=("float", "int8"),
+                   help="int8: int8 weight-only matrices (cotdrive_jax.lm.int8), ~2x faster "
+                        "decoding on an AVX2 CPU")
     p.add_argument("--chunk", type=int, default=64, help="windows per durable append")
     p.add_argument("--drop-unparsed", action="store_true",
                    help="leave answers the parser rejects out of the JSONL")
@@ -274,8 +284,8 @@ def main(argv=None) -> None:
             student=args.student, windows=args.windows, out=args.out,
             splits=tuple(args.split or ("test",)), limit=args.limit,
             batch_size=args.batch_size, max_new_tokens=args.max_new_tokens, dtype=args.dtype,
-            chunk=args.chunk, drop_unparsed=args.drop_unparsed, force=args.force,
-            progress=not args.no_progress)
+            weights=args.weights, chunk=args.chunk, drop_unparsed=args.drop_unparsed,
+            force=args.force, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e

@@ -22,7 +22,12 @@ including the first EOS (as transformers' generate returns them, minus its paddi
 
 dtype "bfloat16" casts the matrices (kernels and embeddings) once, keeps keys/values in
 bf16, and runs matmuls in bf16 with f32 accumulation; norms, softmax, RoPE and logits
-stay float32.
+stay float32. dtype "auto" is cotdrive_jax.dtypes.resolve_dtype's choice (bf16 only where
+the CPU has native bf16).
+
+weights "int8" stores every matrix as int8 with a float32 scale per output channel
+(int8.py: weight-only, activations in the compute dtype; the decode steps' matmuls run in
+the AVX2 kernel int8_matmul.cc on CPUs that have it), a quarter of float32's bytes.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import numpy as np
 from flax import nnx
 from tqdm import tqdm
 
+from cotdrive_jax.dtypes import resolve_dtype
 from cotdrive_jax.lm.cache import (
     CacheOverflowError,
     KVCache,
@@ -44,9 +50,11 @@ from cotdrive_jax.lm.cache import (
     extend_cache,
     init_cache,
 )
+from cotdrive_jax.lm.int8 import quantize_state
 from cotdrive_jax.lm.layers import CausalLM
 from cotdrive_jax.text.encoder import micro_batch
 
+WEIGHTS = (None, "float", "int8")
 DEFAULT_BUCKETS = (16, 32, 64, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096)
 
 
@@ -84,7 +92,7 @@ class Generator:
     def __init__(self, model: CausalLM, *, pad_id: int | None = None,
                  eos_ids: Sequence[int] | None = None, buckets: Sequence[int] = DEFAULT_BUCKETS,
                  max_cache: int | None = None, dtype: str | None = None, batch_size: int = 16,
-                 tokens_per_step: int = 2048):
+                 tokens_per_step: int = 2048, weights: str | None = None):
         cfg = model.config
         self.config = cfg
         self.eos_ids = tuple(cfg.eos_ids if eos_ids is None else eos_ids)
@@ -100,10 +108,18 @@ class Generator:
                                     | {self.max_cache}))
         self.batch_size = batch_size
         self.tokens_per_step = tokens_per_step
+        if dtype == "auto":
+            dtype = resolve_dtype("auto", what="student LM")
         self.dtype = dtype or model.compute_dtype
         compute = as_dtype(self.dtype)
+        if weights not in WEIGHTS:
+            raise ValueError(f"weights={weights!r}: choose one of {WEIGHTS}")
+        self.weights = weights or "float"
         self._graphdef, state = nnx.split(model)
-        self._state = state if compute == jnp.float32 else cast_matrices(state, compute)
+        if self.weights == "int8":
+            self._state = quantize_state(state)
+        else:
+            self._state = state if compute == jnp.float32 else cast_matrices(state, compute)
         self.traces: dict[tuple, int] = {}
         self.stats: dict[str, float] = {}
         self._on_step: Callable[[int], object] | None = None  # set by generate(progress=)

@@ -3,7 +3,9 @@ an optional KV cache, masks from padding, and the `CausalLM` skeleton.
 
 Precision: parameters are float32 masters. Matmuls run in the compute dtype (float32 or
 bfloat16) and accumulate in float32; the residual stream, norms, RoPE, softmax and logits
-stay float32. Attention keys/values are kept (and cached) in the compute dtype.
+stay float32. Attention keys/values are kept (and cached) in the compute dtype. A kernel or
+embedding may hold an int8.Int8Weight instead (Generator(weights="int8")): its matmuls
+then go through int8.int8_matmul.
 
 Parameter names (our nnx paths) are the same in every family where the role is the same:
 `embed.embedding`, `layers.i.{attn_norm,mlp_norm}.{scale,bias}`, `layers.i.attn.qkv`
@@ -23,6 +25,7 @@ from flax import nnx
 
 from cotdrive_jax.lm.cache import KVCache, as_dtype, check_room
 from cotdrive_jax.lm.config import LMConfig
+from cotdrive_jax.lm.int8 import Int8Weight, int8_matmul
 
 MASK_BIAS = -1e9  # additive bias of masked keys: exp() underflows to exactly 0
 INIT = nnx.initializers.normal(0.02)
@@ -48,8 +51,11 @@ class Linear(nnx.Module):
         self.bias = nnx.Param(jnp.zeros((n_out,), jnp.float32)) if bias else None
 
     def __call__(self, x: jax.Array, dtype) -> jax.Array:
-        y = jnp.dot(x.astype(dtype), self.kernel[...].astype(dtype),
-                    preferred_element_type=jnp.float32)
+        w = self.kernel.get_value()
+        if isinstance(w, Int8Weight):  # quantised by int8.quantize_state (Generator)
+            y = int8_matmul(x, w, dtype)
+        else:
+            y = jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
         return y if self.bias is None else y + self.bias[...].astype(jnp.float32)
 
 
@@ -83,10 +89,16 @@ class Embed(nnx.Module):
         self.embedding = nnx.Param(INIT(rngs.params(), (n, dim), jnp.float32))
 
     def __call__(self, ids: jax.Array) -> jax.Array:
-        return jnp.take(self.embedding[...], ids, axis=0, mode="clip").astype(jnp.float32)
+        table = self.embedding.get_value()
+        if isinstance(table, Int8Weight):
+            rows = jnp.take(table.q, ids, axis=0, mode="clip").astype(jnp.float32)
+            return rows * jnp.take(table.scale, ids, axis=0, mode="clip")[..., None]
+        return jnp.take(table, ids, axis=0, mode="clip").astype(jnp.float32)
 
     def attend(self, x: jax.Array, dtype) -> jax.Array:
         """Tied output head: x E^T."""
+        if isinstance(self.embedding.get_value(), Int8Weight):
+            return int8_matmul(x, self.embedding.get_value(), dtype)
         return jnp.einsum("...d,vd->...v", x.astype(dtype), self.embedding[...].astype(dtype),
                           preferred_element_type=jnp.float32)
 
