@@ -93,10 +93,10 @@ def int8_matmul(x: jax.Array, w: Int8Weight, dtype=jnp.float32) -> jax.Array:
     rows = 1
     for d in lead:
         rows *= d
+    x2 = x.reshape(rows, k)  # 2-D: XLA:CPU runs a dot with several free lhs axes as a loop
     if rows <= SMALL_ROWS and k % 8 == 0 and int8_kernel.available():
-        y = int8_kernel.call(x.reshape(rows, k).astype(jnp.float32), w.q, w.scale)
-        return y.reshape(*lead, n)
+        return int8_kernel.call(x2.astype(jnp.float32), w.q, w.scale).reshape(*lead, n)
     weights = jax.lax.optimization_barrier(w.q.astype(dtype))
-    y = jnp.einsum("...k,nk->...n", x.astype(dtype), weights,
-                   preferred_element_type=jnp.float32)
-    return y * w.scale
+    y = jax.lax.dot_general(x2.astype(dtype), weights, (((1,), (1,)), ((), ())),
+                            preferred_element_type=jnp.float32)
+    return (y * w.scale).reshape(*lead, n)
