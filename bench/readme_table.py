@@ -63,6 +63,44 @@ def comparison(r: dict) -> list[str]:
     return lines + [""] + [f"{n}." for n in notes] + [""] + breakdown(raw)
 
 
+def student(r: dict) -> list[str]:
+    """The decode summary of an lm_generate.json: tokens/s of every side's settings at
+    batch 1 and 16, each side's best, and the ratios the targets are set on (empty for
+    other results)."""
+    if r.get("benchmark") != "lm_generate":
+        return []
+    batches = ("1", "16")
+    sides: list[tuple[str, dict]] = []
+    for name, v in r.get("flax", {}).items():
+        sides.append((f"Flax {name}", v))
+    for n, dtypes in r.get("torch_runs", {}).items():
+        for d, v in dtypes.items():
+            sides.append((f"torch eager {d}, {n} thr", v))
+    if r.get("torch_compile") and r["torch_compile"].get("float32"):
+        sides.append(("torch.compile float32, 2 thr", r["torch_compile"]["float32"]))
+    for n, run in r.get("llama_cpp_runs", {}).items():
+        by_batch: dict = {}
+        for v in run.get("runs", {}).values():
+            b = str(v["batch"])
+            if b not in by_batch or v["decode_tok_s"] > by_batch[b]["decode_tok_s"]:
+                by_batch[b] = v
+        sides.append((f"llama.cpp Q4_1, {n} thr", by_batch))
+    lines = ["| setting | decode tokens/s, batch 1 | batch 16 | annotations/s (16 scenes) |",
+             "|---|---:|---:|---:|"]
+    for name, v in sides:
+        cells = [f"{v[b]['decode_tok_s']:.1f}" if b in v and "decode_tok_s" in v[b] else "-"
+                 for b in batches]
+        ann = v.get("annotate", {}).get("annotations_s")
+        lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
+                     f"{'-' if ann is None else f'{ann:.3f}'} |")
+    keep = [row for row in r.get("rows", []) if row["name"].startswith("ratio decode best")
+            or "int8 / best torch" in row["name"] or row["name"].startswith("BERTScore")
+            or "int8" in row["name"] and row["name"].startswith("quality")]
+    lines += [""] + [f"- {row['name'].strip()}: **{row['value']:.2f}{row['unit']}** "
+                     f"{_met(row['value'], row.get('target'))}".rstrip() for row in keep]
+    return lines + [""]
+
+
 def breakdown(raw: dict) -> list[str]:
     """Where each side's train step goes (profiled), and the Amdahl bound on JAX / eager
     were every non-matmul JAX op free (empty for results without profiles)."""
@@ -107,7 +145,7 @@ def table(folder: Path) -> str:
         m = r.get("machine", {})
         lines.append(f"`{path.name}` ({r.get('date', '?')}, {m.get('cpus', '?')} CPUs, "
                      f"{m.get('platform', '?')}):\n")
-        summary = comparison(r)
+        summary = comparison(r) or student(r)
         lines += summary
         if summary:
             lines += ["<details><summary>all rows</summary>", ""] + rows_table(r) + \

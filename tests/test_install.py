@@ -93,6 +93,11 @@ def test_installed_not_editable_with_its_configs(venv):
     assert Path(module).is_relative_to(venv_root), module  # the venv's copy, not the repo
     assert Path(configs).is_relative_to(venv_root) and (Path(configs) / "highd.py").is_file()
     assert {"highd", "sumo_highway", "student_smollm2"} <= set(names)
+    # the int8 kernel's source ships with the package (it is compiled on first use)
+    proc = _run(venv, "-c", "from cotdrive_jax.lm import int8_kernel as k; "
+                "print(k.SOURCE, k.SOURCE.is_file())")
+    assert proc.returncode == 0 and proc.stdout.split()[-1] == "True", proc.stdout + proc.stderr
+    assert Path(proc.stdout.split()[0]).is_relative_to(venv_root)
 
 
 def test_train_help_and_a_tiny_config_from_outside_the_repo(venv):
