@@ -84,6 +84,8 @@ def student(r: dict) -> list[str]:
             b = str(v["batch"])
             if b not in by_batch or v["decode_tok_s"] > by_batch[b]["decode_tok_s"]:
                 by_batch[b] = v
+        if run.get("annotate"):
+            by_batch["annotate"] = run["annotate"]
         sides.append((f"llama.cpp Q4_1, {n} thr", by_batch))
     lines = ["| setting | decode tokens/s, batch 1 | batch 16 | annotations/s (16 scenes) |",
              "|---|---:|---:|---:|"]
@@ -94,8 +96,8 @@ def student(r: dict) -> list[str]:
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
                      f"{'-' if ann is None else f'{ann:.3f}'} |")
     keep = [row for row in r.get("rows", []) if row["name"].startswith("ratio decode best")
-            or "int8 / best torch" in row["name"] or row["name"].startswith("BERTScore")
-            or "int8" in row["name"] and row["name"].startswith("quality")]
+            or "int8 / best torch" in row["name"] or "BERTScore" in row["name"]
+            or row["name"].startswith(("Flax int8 vs", "ratio annotations"))]
     lines += [""] + [f"- {row['name'].strip()}: **{row['value']:.2f}{row['unit']}** "
                      f"{_met(row['value'], row.get('target'))}".rstrip() for row in keep]
     return lines + [""]
@@ -132,7 +134,9 @@ def breakdown(raw: dict) -> list[str]:
 
 def rows_table(r: dict) -> list[str]:
     lines = ["| measure | value | unit | target |", "|---|---:|---|---|"]
-    for row in r["rows"]:
+    for row in r.get("rows", []):
+        if "value" not in row:  # a structured record (data_audit.json), not a measure
+            continue
         lines.append(f"| {row['name'].strip()} | {row['value']:,.2f} | {row['unit']} | "
                      f"{_met(row['value'], row.get('target'))} |")
     return lines
@@ -142,6 +146,8 @@ def table(folder: Path) -> str:
     lines = []
     for path in sorted(folder.glob("*.json")):
         r = json.loads(path.read_text())
+        if not any("value" in row for row in r.get("rows", [])):
+            continue  # a report without measure rows (language_ablation.json: own docs)
         m = r.get("machine", {})
         lines.append(f"`{path.name}` ({r.get('date', '?')}, {m.get('cpus', '?')} CPUs, "
                      f"{m.get('platform', '?')}):\n")
