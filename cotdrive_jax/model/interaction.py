@@ -5,7 +5,9 @@ post-LN transformer layers (masked multi-head self-attention over the agents of 
 `heads` heads, width `hidden`, + FFN). Frames are folded into the batch, so one set of
 weights serves every frame. Keys are masked by hist_valid; a frame where every agent is
 padding yields zeros from attention (no NaN). The target's (agent 0) token -> MLP -> F_p
-(B, H, hidden).
+(B, H, hidden). Only that token of the last layer is ever read, so the last layer computes
+it alone (TransformerLayer.first_token: keys and values of every agent, the query, FFN and
+norms of the target): the same numbers as the full layer for a third of its matmul work.
 
 use_interaction=False (the "no IA" ablation): no attention layers; F_p = MLP(embed(target)).
 """
@@ -36,6 +38,10 @@ class InteractionEncoder(nnx.Module):
             return self.out(self.embed(x[:, 0]))
         tokens = self.embed(jnp.swapaxes(x, 1, 2))  # (B, H, A, d): frames x agents
         mask = jnp.swapaxes(valid, 1, 2)  # (B, H, A)
-        for layer in self.layers:
+        if not len(self.layers):
+            return self.out(tokens[:, :, 0])
+        for layer in self.layers[:-1]:
             tokens = layer(tokens, mask)
-        return self.out(tokens[:, :, 0])
+        # Only the target's token of the last layer is read: that layer runs its query
+        # side, FFN and norms on the target alone (keys and values still cover every agent).
+        return self.out(self.layers[-1].first_token(tokens, mask))

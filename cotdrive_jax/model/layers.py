@@ -8,6 +8,7 @@ softmax and the LSTM cell state stay float32, so bf16 only speeds up the matmuls
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -130,14 +131,21 @@ class LSTM(nnx.Module):
         n, m = xs.shape[1], 1 if modes is None else modes.shape[0]
         zeros = jnp.zeros((n * m, self.n_hidden), F32)
 
+        # tanh(x) = 2 sigmoid(2x) - 1: one sigmoid over the whole (N, 4h) gate block (the
+        # candidate's quarter pre-scaled by 2) and one for the cell. XLA:CPU ran the mixed
+        # sigmoid / tanh cell of a forward-only scan as scalar code (measured: the decoder's
+        # 25-step, 1152-row forward 49 -> 23 ms); differs from tanh by ~1e-7 absolute.
+        scale = np.ones((g4,), np.float32)
+        scale[2 * self.n_hidden:3 * self.n_hidden] = 2.0
+
         def step(carry, g):
             h, c = carry
             if modes is not None:
                 g = (g[:, None] + modes[None]).reshape(n * m, g4)
             z = g + jnp.dot(h.astype(self.dtype), wh, preferred_element_type=F32)
-            i, f, u, o = jnp.split(z, 4, axis=-1)
-            c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(u)
-            h = jax.nn.sigmoid(o) * jnp.tanh(c)
+            i, f, u, o = jnp.split(jax.nn.sigmoid(z * scale), 4, axis=-1)
+            c = f * c + i * (2.0 * u - 1.0)
+            h = o * (2.0 * jax.nn.sigmoid(2.0 * c) - 1.0)
             return (h, c), h
 
         (h, _), hs = jax.lax.scan(step, (zeros, zeros), xs)
@@ -151,16 +159,81 @@ class LSTM(nnx.Module):
 
 def masked_attention(q, k, v, key_mask, dtype):
     """Multi-head attention. q (..., Nq, heads, dh), k/v (..., Nk, heads, dh), key_mask
-    (..., Nk) bool. Masked keys get weight exactly 0 (select, not -inf arithmetic); a query
-    whose keys are all masked gets a zero output, never NaN."""
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = jnp.einsum("...qhd,...khd->...hqk", q.astype(dtype), k.astype(dtype),
-                        preferred_element_type=F32) * scale
+    (..., Nk) bool -> (..., Nq, heads, dh) float32. Masked keys get weight exactly 0
+    (select, not -inf arithmetic); a query whose keys are all masked gets a zero output,
+    never NaN.
+
+    Heads move next to the batch axes once ((..., heads, N, dh), kept for the backward
+    pass), and the backward pass is written out (`_attention_bwd`) so that each of its
+    batched dots has a form XLA:CPU hands to its YNNPACK kernels ([M, K] x [K, N] or
+    [M, K] x [N, K] per batch): autodiff's p^T dO contracts the lhs over its row axis,
+    which XLA:CPU ran as a generic loop over the 8,192 9x9x8 products of an interaction
+    layer. Both transposes (p^T, dL^T: 9x9 blocks) are materialised instead, behind an
+    optimization barrier so that XLA does not fold them back into the dots. Measured (one
+    interaction layer, batch 64, fp32, one core, fwd+bwd): 57 -> 49 ms.
+    tests/test_attention_formulation.py keeps the autodiff formulation as the reference."""
+    return _attention(q, k, v, key_mask, jnp.dtype(dtype))
+
+
+def _heads_first(x: jax.Array) -> jax.Array:
+    return jnp.swapaxes(x, -2, -3)  # (..., N, heads, dh) <-> (..., heads, N, dh)
+
+
+def _bdot(spec: str, a: jax.Array, b: jax.Array, dtype) -> jax.Array:
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype), preferred_element_type=F32)
+
+
+def _attention_probs(qt, kt, key_mask, dtype):
+    """qt (..., heads, Nq, dh), kt (..., heads, Nk, dh) -> p (..., heads, Nq, Nk)."""
+    scale = 1.0 / math.sqrt(qt.shape[-1])
+    logits = _bdot("...qd,...kd->...qk", qt, kt, dtype) * scale
     m = key_mask[..., None, None, :]
     p = jax.nn.softmax(jnp.where(m, logits, -1e30), axis=-1)
-    p = jnp.where(m, p, 0.0)
-    return jnp.einsum("...hqk,...khd->...qhd", p.astype(dtype), v.astype(dtype),
-                      preferred_element_type=F32)
+    return jnp.where(m, p, 0.0)
+
+
+def _attention_fwd(q, k, v, key_mask, dtype):
+    qt, kt, vt = _heads_first(q), _heads_first(k), _heads_first(v)
+    p = _attention_probs(qt, kt, key_mask, dtype)
+    out = _heads_first(_bdot("...qk,...kd->...qd", p, vt, dtype))
+    return out, (qt, kt, vt, p)
+
+
+def _attention_bwd(dtype, res, d_out):
+    """dL = p * (dP - rowsum(p * dP)) / sqrt(dh) with dP = dO V^T; masked keys have p = 0,
+    hence dL = 0 there (as autodiff of the select gives)."""
+    qt, kt, vt, p = res
+    scale = 1.0 / math.sqrt(qt.shape[-1])
+    dot_ = _heads_first(d_out)
+    dp = _bdot("...qd,...kd->...qk", dot_, vt, dtype)
+    dl = p * (dp - (p * dp).sum(-1, keepdims=True)) * scale
+    dl_t, p_t = jax.lax.optimization_barrier((jnp.swapaxes(dl, -1, -2), jnp.swapaxes(p, -1, -2)))
+    dq = _bdot("...qk,...kd->...qd", dl, kt, dtype)
+    dk = _bdot("...kq,...qd->...kd", dl_t, qt, dtype)
+    dv = _bdot("...kq,...qd->...kd", p_t, dot_, dtype)
+    return _heads_first(dq), _heads_first(dk), _heads_first(dv), None
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _attention(q, k, v, key_mask, dtype):
+    return _attention_fwd(q, k, v, key_mask, dtype)[0]
+
+
+_attention.defvjp(_attention_fwd, _attention_bwd)
+
+
+def single_query_attention(q, k, v, key_mask, dtype):
+    """masked_attention for one query per batch row: q (..., heads, dh), k/v (..., Nk,
+    heads, dh), key_mask (..., Nk) -> (..., heads, dh). Broadcast products summed over dh
+    and Nk (elementwise work of the size of k): a batched dot here would be thousands of
+    1 x dh x Nk products."""
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    q, k, v = (x.astype(dtype).astype(F32) for x in (q, k, v))  # dtype's rounding, f32 sums
+    logits = (q[..., None, :, :] * k).sum(-1) * scale  # (..., Nk, heads)
+    m = key_mask[..., None]
+    p = jax.nn.softmax(jnp.where(m, logits, -1e30), axis=-2)
+    p = jnp.where(m, p, 0.0).astype(dtype).astype(F32)
+    return (p[..., None] * v).sum(-3)
 
 
 class SelfAttention(nnx.Module):
@@ -180,6 +253,20 @@ class SelfAttention(nnx.Module):
                              self.dtype)
         return self.out(o.reshape(*lead, n, d))
 
+    def first_query(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        """The output of token 0 alone, (..., d): what __call__(x, mask)[..., 0, :] gives,
+        with keys and values for every token but the query, output projection and their
+        gradients for token 0 only."""
+        *lead, n, d = x.shape
+        w, b = self.qkv.kernel[...], self.qkv.bias[...]
+        kv = mm(x, w[:, d:], self.dtype) + b[d:]  # (..., N, 2d)
+        q = mm(x[..., 0, :], w[:, :d], self.dtype) + b[:d]  # (..., d)
+        k, v = jnp.split(kv, 2, axis=-1)
+        heads = (self.heads, d // self.heads)
+        o = single_query_attention(q.reshape(*lead, *heads), k.reshape(*lead, n, *heads),
+                                   v.reshape(*lead, n, *heads), mask, self.dtype)
+        return self.out(o.reshape(*lead, d))
+
 
 class TransformerLayer(nnx.Module):
     """Post-LN layer: x = LN(x + MHA(x)); x = LN(x + FFN(x)), masked over axis -2."""
@@ -193,3 +280,10 @@ class TransformerLayer(nnx.Module):
     def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
         x = self.norm1(x + self.attn(x, mask))
         return self.norm2(x + self.ffn(x))
+
+    def first_token(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        """__call__(x, mask)[..., 0, :], (..., d), computed for token 0 only (a last layer
+        whose other outputs nobody reads: attention's query side, the FFN and the norms run
+        on 1/N of the rows)."""
+        y = self.norm1(x[..., 0, :] + self.attn.first_query(x, mask))
+        return self.norm2(y + self.ffn(y))
