@@ -6,20 +6,34 @@
 A random batch of window shape (paper config: 16 history steps, 25 future, target + 8
 neighbours, 384-d text, ~30% padding), the train step of train.py (forward, stage-2 loss,
 backward, Adam), jitted. Prints the median step time, then a `jax.profiler` trace of
-`--steps` steps split three ways: by op kind (bench/hlo_stats.py: matmul or other), by
-the model source line each XLA op came from (HLO metadata: file:line, so layers.py:170
-is the attention's q.k einsum, forward and backward together), and the `--top` single
-ops. `--infer`: the same for a forward pass of 128 windows. JAX uses every core it may
-run on (`taskset -c 0 python ...` for one core).
+`--steps` steps split four ways: by op kind (bench/hlo_stats.py: matmul or other; the
+wall time of the union of op intervals), by model part (interaction.py, decoder.py, ...:
+the first model file in the op's source chain), by the model source lines each XLA op
+came from (HLO stack frames, innermost first, forward and backward together), and the
+`--top` single ops. The last three take each op's fastest traced run, so that a busy
+machine's preemptions do not land on whichever op was running. `--infer`: the same for
+a forward pass of 128 windows. JAX uses every core it may run on (`taskset -c 0 python
+...` for one core).
+
+Page faults: XLA:CPU allocates each run's temporaries (~230 MB for this train step) with
+malloc; glibc serves blocks that large with a fresh mmap and unmaps them on free, so every
+step first-touches (page-faults and zeroes) all of it again: ~58k faults per step, which
+the trace shows as slow ops that write new buffers. The step's faults are printed;
+`--reuse-memory` sets glibc's malloc to keep freed memory for reuse (mallopt: one arena,
+mmap and trim thresholds 1 GiB; the same as MALLOC_ARENA_MAX=1
+MALLOC_MMAP_THRESHOLD_=1073741824 MALLOC_TRIM_THRESHOLD_=1073741824 in the environment)
+before JAX starts.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
 import gzip
 import json
 import re
+import resource
 import sys
 import tempfile
 import time
@@ -130,25 +144,63 @@ def trace_ops(trace_dir: str) -> list[tuple[str, float]]:
     return [(e["name"], float(e["dur"])) for e in events if e.get("ph") == "X" and "dur" in e]
 
 
-def report(title: str, hlo: str, trace: str, runs: int, top: int) -> None:
-    kinds, src = hlo_stats.op_kinds(hlo), source_of(hlo)
-    by_kind = hlo_stats.trace_breakdown(trace, kinds, runs)
-    print(f"\n== {title}: ms per run by kind (wall, union over threads)")
-    for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]):
-        print(f"  {k:24s} {v:8.2f}")
-    per_op: dict[str, float] = collections.Counter()
+MODULES = ("interaction.py", "crossmodal.py", "ensemble.py", "decoder.py", "language.py",
+           "inputs.py", "forecaster.py")
+
+
+def module_of(chain: str) -> str:
+    """The model part an op belongs to: the first model file (not layers.py) in its
+    source chain; 'loss/optimizer' for ops with no model frame."""
+    files = [part.split(":")[0] for part in chain.split("<")]
+    return next((f for f in files if f in MODULES), "loss/optimizer" if files == ["?"]
+                else files[-1])
+
+
+def op_ms(trace: str, kinds: dict, runs: int) -> dict[str, float]:
+    """ms per run of each op: its fastest traced run times how often it runs per run (a
+    shared, loaded machine preempts some op runs; the minimum is the op's own cost)."""
+    durs = collections.defaultdict(list)
     for name, dur in trace_ops(trace):
         if name in kinds and kinds[name] != "while":
-            per_op[name] += dur / 1e3 / runs
+            durs[name].append(dur / 1e3)
+    return {n: len(v) / runs * min(v) for n, v in durs.items()}
+
+
+def report(title: str, hlo: str, trace: str, runs: int, top: int) -> None:
+    kinds, src = hlo_stats.op_kinds(hlo), source_of(hlo, depth=8)
+    by_kind = hlo_stats.trace_breakdown(trace, kinds, runs)
+    print(f"\n== {title}: ms per run by kind (wall, union over threads; includes preemption)")
+    for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:24s} {v:8.2f}")
+    per_op = op_ms(trace, kinds, runs)
+    per_mod: dict[tuple, float] = collections.Counter()
     per_src: dict[tuple, float] = collections.Counter()
     for name, ms in per_op.items():
-        per_src[(src.get(name, "?"), kinds[name] == "matmul")] += ms
-    print(f"== {title}: summed op ms per run by source line (matmul | other)")
-    for (s, mm), ms in sorted(per_src.items(), key=lambda kv: -kv[1])[:top]:
-        print(f"  {s:60s} {'matmul' if mm else 'other ':6s} {ms:8.2f}")
-    print(f"== {title}: top {top} ops (summed ms per run)")
+        mm = kinds[name] == "matmul"
+        per_mod[(module_of(src.get(name, "?")), mm)] += ms
+        per_src[("<".join(src.get(name, "?").split("<")[:3]), mm)] += ms
+    total = sum(per_op.values())
+    print(f"== {title}: op ms per run by model part (each op's fastest run; sum {total:.1f})")
+    for (m, mm), ms in sorted(per_mod.items(), key=lambda kv: -kv[1]):
+        print(f"  {m:20s} {'matmul' if mm else 'other ':6s} {ms:8.2f}")
+    print(f"== {title}: by source line (matmul | other)")
+    for (s_, mm), ms in sorted(per_src.items(), key=lambda kv: -kv[1])[:top]:
+        print(f"  {s_:60s} {'matmul' if mm else 'other ':6s} {ms:8.2f}")
+    print(f"== {title}: top {top} ops")
     for name, ms in sorted(per_op.items(), key=lambda kv: -kv[1])[:top]:
-        print(f"  {name:32s} {kinds[name]:10s} {src.get(name, '?'):50s} {ms:8.2f}")
+        print(f"  {name:32s} {kinds[name]:10s} {src.get(name, '?')[:50]:50s} {ms:8.2f}")
+
+
+def reuse_memory() -> None:
+    """glibc malloc keeps freed blocks (up to 1 GiB each) for reuse: one arena (worker
+    threads' arenas serve at most 64 MiB from their heaps, so larger blocks were always
+    fresh mmaps), mmap and trim thresholds 1 GiB."""
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_mmap_threshold, m_arena_max = -1, -3, -8
+    for option, value in ((m_arena_max, 1), (m_mmap_threshold, 1 << 30),
+                          (m_trim_threshold, 1 << 30)):
+        if not libc.mallopt(option, value):
+            raise OSError(f"mallopt({option}, {value}) refused")
 
 
 def main() -> None:
@@ -159,7 +211,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--infer", action="store_true")
+    ap.add_argument("--reuse-memory", action="store_true",
+                    help="glibc malloc keeps freed memory (see the module docstring)")
     args = ap.parse_args()
+    if args.reuse_memory:
+        reuse_memory()
     cfg = paper_config(args.ensemble, args.dtype)
     graphdef, params = nnx.split(Forecaster(cfg, rngs=nnx.Rngs(0)))
     tx = optax.adam(1e-3)
@@ -167,16 +223,19 @@ def main() -> None:
     step = train_step_fn(graphdef, tx, cfg.num_lon)
     batch = jax.device_put(random_batch(cfg, args.batch))
     compiled = step.lower(params, opt_state, batch).compile()
-    times = []
+    times, faults = [], []
     for i in range(args.steps + 2):
-        t0 = time.perf_counter()
+        f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
         params, opt_state, loss = compiled(params, opt_state, batch)
         jax.block_until_ready(loss)
         if i >= 2:
             times.append(time.perf_counter() - t0)
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+    mem = compiled.memory_analysis()
     print(f"train step, batch {args.batch}: median {1e3 * np.median(times):.1f} ms "
           f"(min {1e3 * min(times):.1f}); matmul GFLOP/step "
-          f"{hlo_stats.dot_flops(compiled.as_text()) / 1e9:.2f}")
+          f"{hlo_stats.dot_flops(compiled.as_text()) / 1e9:.2f}; temporaries "
+          f"{mem.temp_size_in_bytes / 2**20:.0f} MiB; page faults/step {np.median(faults):.0f}")
     with tempfile.TemporaryDirectory(prefix="fprof_") as trace:
         with jax.profiler.trace(trace):
             for _ in range(args.steps):
