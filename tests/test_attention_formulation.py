@@ -4,7 +4,8 @@ as the references: forward outputs and gradients equal within 1e-5 (float32).
 - model/layers.py: masked_attention's hand-written backward pass, single_query_attention,
   TransformerLayer.first_token, and model/interaction.py's target-only last layer, with
   padding masks that include frames where every agent is padding;
-- model/layers.py: the LSTM cell's gates as one sigmoid (tanh(x) = 2 sigmoid(2x) - 1)."""
+- model/layers.py: the LSTM cell's gates as one sigmoid (tanh(x) = 2 sigmoid(2x) - 1);
+- model/ensemble.py: the TCN's taps as one matmul per layer, its last layer at t0 only."""
 
 from __future__ import annotations
 
@@ -15,13 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from cotdrive_jax.model.ensemble import TCN
 from cotdrive_jax.model.interaction import InteractionEncoder
 from cotdrive_jax.model.layers import (
     F32,
     LSTM,
     SelfAttention,
     TransformerLayer,
+    elu,
     masked_attention,
+    mm,
     single_query_attention,
 )
 from tests.model_fixtures import tiny_config
@@ -228,3 +232,25 @@ def test_lstm_scan_equals_reference():
         return grads_fn(graphdef, f)(state, gates)
 
     assert max_diff(run(LSTM.scan), run(reference_lstm_scan)) < TOL
+
+
+def reference_tcn(tcn: TCN, x, valid):
+    """TCN.__call__ before the rewrite: one matmul per tap, every layer at every step."""
+    y = elu(tcn.inp(x))
+    h = y.shape[1]
+    for d, w, bias in zip(tcn.dilations, tcn.conv_w, tcn.conv_b, strict=True):
+        w = w[...]
+        pad = jnp.pad(y, ((0, 0), ((tcn.kernel_size - 1) * d, 0), (0, 0)))
+        z = sum(mm(pad[:, (tcn.kernel_size - 1 - j) * d:(tcn.kernel_size - 1 - j) * d + h],
+                   w[j], tcn.dtype) for j in range(tcn.kernel_size))
+        y = y + elu(z + bias[...])
+    return tcn.head(y[:, -1])
+
+
+def test_tcn_equals_reference():
+    cfg = tiny_config(hist_steps=10, tcn_dilations=(1, 2, 4), cls_hidden=8)
+    graphdef, state = nnx.split(TCN(cfg, dtype=F32, rngs=nnx.Rngs(0)))
+    state = perturbed(state, 3)
+    x = jnp.asarray(np.random.default_rng(7).normal(size=(5, 10, cfg.hidden)), F32)
+    new = grads_fn(graphdef, lambda m, x: m(x, None))(state, x)
+    assert max_diff(new, grads_fn(graphdef, lambda m, x: reference_tcn(m, x, None))(state, x)) < TOL

@@ -4,7 +4,8 @@ Three architectures read F_c (B, H, hidden) and give lateral and longitudinal lo
 - MS-LSTM: one LSTM per temporal stride s in `mslstm_scales` over the steps
   H-1, H-1-s, ... (t0 always included); last hidden states concatenated -> MLP.
 - TCN: stacked residual dilated causal 1-D convolutions (kernel `tcn_kernel`, dilations
-  `tcn_dilations`); the t0 output -> MLP.
+  `tcn_dilations`), each one matmul over the k taps side by side, the last one at t0
+  only; the t0 output -> MLP.
 - Attention: learned step embedding + one post-LN layer of `cls_heads`-head
   self-attention over the H steps (missing steps masked); masked mean -> MLP.
 The K members of one architecture are ONE module whose parameters carry a leading
@@ -74,14 +75,19 @@ class TCN(nnx.Module):
 
     def __call__(self, x, valid):
         y = elu(self.inp(x))  # (B, H, c)
-        h = y.shape[1]
-        for d, w, bias in zip(self.dilations, self.conv_w, self.conv_b, strict=True):
-            w = w[...]
-            pad = jnp.pad(y, ((0, 0), ((self.kernel_size - 1) * d, 0), (0, 0)))
-            # Causal: output t sees inputs t - j*d, j = 0..k-1 (tap j reads the shifted copy).
-            z = sum(mm(pad[:, (self.kernel_size - 1 - j) * d:(self.kernel_size - 1 - j) * d + h],
-                       w[j], self.dtype) for j in range(self.kernel_size))
-            y = y + elu(z + bias[...])
+        h, k = y.shape[1], self.kernel_size
+        layers = list(zip(self.dilations, self.conv_w, self.conv_b, strict=True))
+        for i, (d, w, bias) in enumerate(layers):
+            w = w[...].reshape(k * w.shape[1], w.shape[2])  # taps stacked: rows of tap j
+            pad = jnp.pad(y, ((0, 0), ((k - 1) * d, 0), (0, 0)))
+            # Causal: output t sees inputs t - j*d, j = 0..k-1 (tap j reads the shifted
+            # copy); the k taps side by side, so each layer is one matmul.
+            if i == len(layers) - 1:  # the head reads the last step only
+                taps = jnp.concatenate([pad[:, (k - 1 - j) * d + h - 1] for j in range(k)], -1)
+                return self.head(y[:, -1] + elu(mm(taps, w, self.dtype) + bias[...]))
+            taps = jnp.concatenate([pad[:, (k - 1 - j) * d:(k - 1 - j) * d + h]
+                                    for j in range(k)], -1)
+            y = y + elu(mm(taps, w, self.dtype) + bias[...])
         return self.head(y[:, -1])
 
 
