@@ -83,7 +83,8 @@ def padding_mask(rng, shape):
 
 
 def max_diff(a, b) -> float:
-    return max(float(jnp.max(jnp.abs(x - y)))
+    """Largest absolute difference over matching leaves (numpy: no program per shape)."""
+    return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
@@ -96,16 +97,15 @@ def test_masked_attention_equals_reference():
     def loss(fn, q, k, v):
         return jnp.sum(fn(q, k, v, mask, F32) * g)
 
-    def out_and_grads(fn):
-        return compiled(lambda *a: (fn(*a, mask, F32),
-                                    jax.grad(lambda *a: loss(fn, *a), argnums=(0, 1, 2))(*a)),
-                        q, k, v)
+    def out_and_grads(fn, *a):
+        return fn(*a, mask, F32), jax.grad(lambda *a: loss(fn, *a), argnums=(0, 1, 2))(*a)
 
-    (out, grads), ref = out_and_grads(masked_attention), out_and_grads(reference_attention)
+    (out, grads), ref = compiled(lambda *a: (out_and_grads(masked_attention, *a),
+                                             out_and_grads(reference_attention, *a)), q, k, v)
     assert not np.isnan(np.asarray(out)).any()
-    assert float(jnp.abs(out[0, 0]).max()) == 0.0  # all keys padded -> zeros
+    assert float(np.abs(np.asarray(out[0, 0])).max()) == 0.0  # all keys padded -> zeros
     assert max_diff((out, grads), ref) < TOL
-    assert float(jnp.abs(grads[0][0, 0]).max()) == 0.0
+    assert float(np.abs(np.asarray(grads[0][0, 0])).max()) == 0.0
 
 
 def test_single_query_attention_equals_reference():
@@ -121,11 +121,11 @@ def test_single_query_attention_equals_reference():
     def new(q, k, v):
         return single_query_attention(q, k, v, mask, F32)
 
-    def out_and_grads(fn):
-        return compiled(lambda *a: (fn(*a), jax.grad(lambda *a: jnp.sum(fn(*a) * g),
-                                                      argnums=(0, 1, 2))(*a)), q, k, v)
+    def out_and_grads(fn, *a):
+        return fn(*a), jax.grad(lambda *a: jnp.sum(fn(*a) * g), argnums=(0, 1, 2))(*a)
 
-    assert max_diff(out_and_grads(new), out_and_grads(ref)) < TOL
+    assert max_diff(*compiled(lambda *a: (out_and_grads(new, *a), out_and_grads(ref, *a)),
+                              q, k, v)) < TOL
 
 
 def perturbed(state, seed: int):
@@ -134,23 +134,28 @@ def perturbed(state, seed: int):
     is an exact zero vector and a frame without agents puts zeros into LayerNorm, whose
     1/sqrt(eps) scales gradients to ~1e6, where float32 rounding alone exceeds 1e-5."""
     rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda x: x + jnp.asarray(0.1 * rng.normal(size=x.shape), x.dtype),
-                        state)
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x) + 0.1 * rng.normal(size=x.shape),
+                                              x.dtype), state)
 
 
-def grads_fn(graphdef, fn):
-    """jit((state, x) -> (output, gradients of sum(sin(output)) for state and x))."""
+def grads_fn(graphdef, new, ref):
+    """jit((state, x) -> ((output, gradients of sum(sin(output)) for state and x) of `new`,
+    the same of `ref`)): both formulations in one program, compiled once for every call."""
 
-    def loss(state, x):
-        out = fn(nnx.merge(graphdef, state), x)
-        return jnp.sum(jnp.sin(out)), out
+    def out_and_grads(fn, state, x):
+        def loss(state, x):
+            out = fn(nnx.merge(graphdef, state), x)
+            return jnp.sum(jnp.sin(out)), out
 
-    grad = jax.grad(loss, argnums=(0, 1), has_aux=True)
+        grads, out = jax.grad(loss, argnums=(0, 1), has_aux=True)(state, x)
+        return out, grads
+
     cache = {}
 
-    def run(state, x):  # compiled once per formulation, run for several states
+    def run(state, x):
         if "fn" not in cache:
-            cache["fn"] = jax.jit(lambda s, x: grad(s, x)[::-1]).lower(state, x).compile(FAST)
+            both = jax.jit(lambda s, x: (out_and_grads(new, s, x), out_and_grads(ref, s, x)))
+            cache["fn"] = both.lower(state, x).compile(FAST)
         return cache["fn"](state, x)
 
     return run
@@ -164,16 +169,18 @@ def test_interaction_encoder_equals_reference():
     cfg = tiny_config(interaction_layers=2, num_agents=5, hist_steps=6)
     graphdef, init = nnx.split(InteractionEncoder(cfg, dtype=F32, rngs=nnx.Rngs(0)))
     rng = np.random.default_rng(3)
-    valid = jnp.asarray(padding_mask(rng, (4, 6, 5)).transpose(0, 2, 1))  # (B, A, H)
-    x = jnp.where(valid[..., None], jnp.asarray(rng.normal(size=(4, 5, 6, 20)), F32), 0.0)
-    new = grads_fn(graphdef, lambda m, x: m(x, valid))
-    ref = grads_fn(graphdef, lambda m, x: reference_interaction(m, x, valid))
-    trained = perturbed(init, 1)
-    out = new(trained, x)
-    assert not np.isnan(np.asarray(out[0])).any()
-    assert max_diff(out, ref(trained, x)) < TOL
-    for a, b in zip(jax.tree.leaves(new(init, x)), jax.tree.leaves(ref(init, x)), strict=True):
-        assert float(jnp.max(jnp.abs(a - b))) <= TOL * max(1.0, float(jnp.max(jnp.abs(b))))
+    valid = padding_mask(rng, (4, 6, 5)).transpose(0, 2, 1)  # (B, A, H)
+    x = jnp.asarray(np.where(valid[..., None], rng.normal(size=(4, 5, 6, 20)), 0.0), F32)
+    valid = jnp.asarray(valid)
+    both = grads_fn(graphdef, lambda m, x: m(x, valid),
+                    lambda m, x: reference_interaction(m, x, valid))
+    new, ref = both(perturbed(init, 1), x)
+    assert not np.isnan(np.asarray(new[0])).any()
+    assert max_diff(new, ref) < TOL
+    new, ref = both(init, x)
+    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(ref), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.max(np.abs(a - b)) <= TOL * max(1.0, float(np.max(np.abs(b))))
 
 
 def test_jitted_vmapped_attention_equals_reference():
@@ -182,14 +189,16 @@ def test_jitted_vmapped_attention_equals_reference():
     q, k, v = (jnp.asarray(rng.normal(size=(2, 3, 6, 2, 4)), F32) for _ in range(3))
     mask = jnp.asarray(padding_mask(rng, (3, 6)))
 
-    def out_and_grads(fn):
-        def run(q, k, v):
-            out = jax.vmap(lambda a, b, c: fn(a, b, c, mask, F32))(q, k, v)
-            return out, jax.grad(lambda *a: jnp.sum(jnp.cos(
-                jax.vmap(lambda a, b, c: fn(a, b, c, mask, F32))(*a))), argnums=(0, 1, 2))(q, k, v)
-        return compiled(run, q, k, v)
+    def out_and_grads(fn, *a):
+        def vmapped(*a):
+            return jax.vmap(lambda q, k, v: fn(q, k, v, mask, F32))(*a)
 
-    assert max_diff(out_and_grads(masked_attention), out_and_grads(reference_attention)) < TOL
+        return vmapped(*a), jax.grad(lambda *a: jnp.sum(jnp.cos(vmapped(*a))),
+                                     argnums=(0, 1, 2))(*a)
+
+    assert max_diff(*compiled(lambda *a: (out_and_grads(masked_attention, *a),
+                                          out_and_grads(reference_attention, *a)),
+                              q, k, v)) < TOL
 
 
 def reference_lstm_scan(lstm: LSTM, gates, modes=None):
@@ -225,13 +234,14 @@ def test_lstm_scan_equals_reference():
     gates = jnp.asarray(3.0 * rng.normal(size=(5, 25, 64)), F32)
     modes = jnp.asarray(rng.normal(size=(3, 64)), F32)
 
-    def run(scan):
+    def outputs(scan):
         def f(lstm, gates):
             return jnp.concatenate([jnp.concatenate([a.ravel(), b.ravel()])
                                     for a, b in (scan(lstm, gates), scan(lstm, gates, modes))])
-        return grads_fn(graphdef, f)(state, gates)
+        return f
 
-    assert max_diff(run(LSTM.scan), run(reference_lstm_scan)) < TOL
+    both = grads_fn(graphdef, outputs(LSTM.scan), outputs(reference_lstm_scan))
+    assert max_diff(*both(state, gates)) < TOL
 
 
 def reference_tcn(tcn: TCN, x, valid):
@@ -252,5 +262,5 @@ def test_tcn_equals_reference():
     graphdef, state = nnx.split(TCN(cfg, dtype=F32, rngs=nnx.Rngs(0)))
     state = perturbed(state, 3)
     x = jnp.asarray(np.random.default_rng(7).normal(size=(5, 10, cfg.hidden)), F32)
-    new = grads_fn(graphdef, lambda m, x: m(x, None))(state, x)
-    assert max_diff(new, grads_fn(graphdef, lambda m, x: reference_tcn(m, x, None))(state, x)) < TOL
+    both = grads_fn(graphdef, lambda m, x: m(x, None), lambda m, x: reference_tcn(m, x, None))
+    assert max_diff(*both(state, x)) < TOL
