@@ -23,7 +23,7 @@ from flax import nnx
 from forecaster_job import PROFILE_STEPS, TRAIN_BATCH, read_job, timed
 from matmul_flops import jax_rates
 
-from cotdrive_jax import sharding, train
+from cotdrive_jax import host_memory, sharding, train
 
 
 def flat_params(params) -> dict[str, np.ndarray]:
@@ -42,8 +42,10 @@ def flat_params(params) -> dict[str, np.ndarray]:
 
 
 def jax_worker(work: Path, out: Path) -> None:
+    malloc_reuse = host_memory.keep_freed_memory()  # as train.main does, before any step
     job, cfg, batches = read_job(work)
-    res = {"cores": len(os.sched_getaffinity(0)), "jax": jax.__version__, "dtypes": {}}
+    res = {"cores": len(os.sched_getaffinity(0)), "jax": jax.__version__,
+           "malloc_reuse": malloc_reuse, "dtypes": {}}
     for dtype in job["dtypes"]:
         cfg.dtype = dtype
         res["dtypes"][dtype] = jax_dtype(cfg, job, batches, work)

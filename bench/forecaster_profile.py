@@ -19,7 +19,8 @@ Page faults: XLA:CPU allocates each run's temporaries (~230 MB for this train st
 malloc; glibc serves blocks that large with a fresh mmap and unmaps them on free, so every
 step first-touches (page-faults and zeroes) all of it again: ~58k faults per step, which
 the trace shows as slow ops that write new buffers. The step's faults are printed;
-`--reuse-memory` sets glibc's malloc to keep freed memory for reuse (mallopt: one arena,
+`--reuse-memory` sets glibc's malloc to keep freed memory for reuse, as train.main does
+(cotdrive_jax.host_memory; mallopt: one arena,
 mmap and trim thresholds 1 GiB; the same as MALLOC_ARENA_MAX=1
 MALLOC_MMAP_THRESHOLD_=1073741824 MALLOC_TRIM_THRESHOLD_=1073741824 in the environment)
 before JAX starts.
@@ -29,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import ctypes
 import gzip
 import json
 import re
@@ -48,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402,F401  (puts the repository root on sys.path)
 import hlo_stats  # noqa: E402
 
+from cotdrive_jax import host_memory  # noqa: E402
 from cotdrive_jax.losses import stage2_loss  # noqa: E402
 from cotdrive_jax.model import Forecaster, model_config  # noqa: E402
 
@@ -191,18 +192,6 @@ def report(title: str, hlo: str, trace: str, runs: int, top: int) -> None:
         print(f"  {name:32s} {kinds[name]:10s} {src.get(name, '?')[:50]:50s} {ms:8.2f}")
 
 
-def reuse_memory() -> None:
-    """glibc malloc keeps freed blocks (up to 1 GiB each) for reuse: one arena (worker
-    threads' arenas serve at most 64 MiB from their heaps, so larger blocks were always
-    fresh mmaps), mmap and trim thresholds 1 GiB."""
-    libc = ctypes.CDLL("libc.so.6")
-    m_trim_threshold, m_mmap_threshold, m_arena_max = -1, -3, -8
-    for option, value in ((m_arena_max, 1), (m_mmap_threshold, 1 << 30),
-                          (m_trim_threshold, 1 << 30)):
-        if not libc.mallopt(option, value):
-            raise OSError(f"mallopt({option}, {value}) refused")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ensemble", default="3x2")
@@ -215,7 +204,7 @@ def main() -> None:
                     help="glibc malloc keeps freed memory (see the module docstring)")
     args = ap.parse_args()
     if args.reuse_memory:
-        reuse_memory()
+        host_memory.keep_freed_memory()
     cfg = paper_config(args.ensemble, args.dtype)
     graphdef, params = nnx.split(Forecaster(cfg, rngs=nnx.Rngs(0)))
     tx = optax.adam(1e-3)

@@ -11,16 +11,24 @@ from forecaster_job import INFER_BATCH, INFER_BATCHES, TRAIN_BATCH
 from matmul_flops import best
 
 DT = {"float32": "fp32", "bfloat16": "bf16"}
-TARGETS = {"train_eager": 3.0, "train_compile": 1.5, "infer_eager": 3.0}
+
+
+def target(key: str, threads: int) -> float | None:
+    """The ratio a cell is held to (issue 18): training >= 2x torch eager at 1 thread and
+    >= 3x at 2, >= 1.5x torch.compile; inference >= 3x eager."""
+    if key == "train_eager":
+        return 3.0 if threads >= 2 else 2.0
+    return {"train_compile": 1.5, "infer_eager": 3.0}.get(key)
 
 
 def matmul_ceiling(rates: dict) -> dict[str, float]:
     return {dtype: best(r) for dtype, r in rates.items()}
 
 
-def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, dict]:
-    """Rows and ratios of one JAX setting against one torch setting."""
+def compare_rows(jx: dict, tr: dict, threads: int, ensemble: str) -> tuple[list, dict]:
+    """Rows and ratios of one JAX setting against one torch setting at `threads`."""
     rows, ratios = [], {}
+    label = f"{threads} thr"  # JAX on its cores vs torch at `threads`
     jcores = jx["matmul"]
     tmm = tr["matmul"]
     for dtype, j in jx["dtypes"].items():
@@ -62,13 +70,13 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
                                  ms, "ms", None))
                 rows.append((f"bound on torch eager / JAX inference if every non-matmul JAX "
                              f"op took no time ({tag})", tm["infer_s"] * 1e3 / jinf, "x",
-                             TARGETS.get("infer_eager")))
+                             target("infer_eager", threads)))
             if jax_mm and mode == "eager":
                 # Amdahl: were every JAX op but its matmuls free, the step would still take
                 # jax_mm; no JAX speed-up of the other ops can pass this ratio.
                 rows.append((f"bound on JAX / {name} training if every non-matmul JAX op "
                              f"took no time ({tag})", tstep * 1e3 / jax_mm, "x",
-                             TARGETS.get("train_eager")))
+                             target("train_eager", threads)))
             rows.append((f"{name} train matmul FLOP/s as % of its matmul ceiling "
                          f"{ceil_t / 1e9:.0f} GFLOP/s ({tag})",
                          j["train_flops"] / tstep / ceil_t * 100, "%", None))
@@ -78,9 +86,9 @@ def compare_rows(jx: dict, tr: dict, label: str, ensemble: str) -> tuple[list, d
             ratios[f"{dtype}/{label}/train_{key}"] = rt
             ratios[f"{dtype}/{label}/infer_{key}"] = ri
             rows.append((f"ratio JAX / {name}, training ({tag})", rt, "x",
-                         TARGETS.get(f"train_{key}")))
+                         target(f"train_{key}", threads)))
             rows.append((f"ratio JAX / {name}, inference ({tag})", ri, "x",
-                         TARGETS.get(f"infer_{key}")))
+                         target(f"infer_{key}", threads)))
             if mode == "compile":
                 rows.append((f"{name} compile, train step / forward ({tag})",
                              tm["compile_train_s"] + tm["compile_infer_s"], "s", None))
@@ -104,9 +112,7 @@ def summarize(raw: dict, source: str, run_args: dict) -> dict:
     rows, ratios = [], {}
     for key, sides in raw.items():
         threads = int(key.removeprefix("threads"))
-        # label: JAX on its cores vs torch at `threads`
-        r, q = compare_rows(sides["jax"], sides["torch"], f"{threads} thr",
-                            run_args["ensemble"])
+        r, q = compare_rows(sides["jax"], sides["torch"], threads, run_args["ensemble"])
         rows += r
         ratios.update(q)
     first = next(iter(raw.values()))

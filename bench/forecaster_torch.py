@@ -20,11 +20,13 @@ from forecaster_job import INFER_BATCHES, PROFILE_STEPS, TRAIN_BATCH, read_job, 
 from matmul_flops import torch_rates
 from torch.profiler import ProfilerActivity, profile
 
+from cotdrive_jax import host_memory
 from cotdrive_jax.export import torch_loss
 from cotdrive_jax.export.convert import build_torch_model
 
 
 def torch_worker(work: Path, out: Path, threads: int) -> None:
+    malloc_reuse = host_memory.keep_freed_memory()  # the JAX worker's malloc setting too
     torch.set_num_threads(threads)
     job, cfg, batches = read_job(work)
     t = job["train"]
@@ -32,7 +34,8 @@ def torch_worker(work: Path, out: Path, threads: int) -> None:
     tensors = {kind: [{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()}
                       for b in bs] for kind, bs in batches.items()}
     res = {"threads": torch.get_num_threads(), "torch": torch.__version__,
-           "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "dtypes": {}}
+           "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+           "malloc_reuse": malloc_reuse, "dtypes": {}}
     for dtype in job["dtypes"]:
         cfg.dtype = dtype  # the twin autocasts to bf16 itself for dtype=bfloat16
         res["dtypes"][dtype] = {}

@@ -424,9 +424,11 @@ def main(argv=None):
     p.add_argument("--flax-variants", default=",".join(FLAX_VARIANTS),
                    help="comma list of Flax variants to run, float32 first (float32, "
                         "bfloat16, int8 = int8 weights, dtype auto)")
-    p.add_argument("--flax-ann-dtypes", default="float32,int8",
+    p.add_argument("--flax-ann-dtypes", default="float32,bfloat16,int8",
                    help="comma list of Flax variants that run the annotation measure (the "
-                        "int8-vs-float32 BERTScore needs both)")
+                        "int8-vs-float32 BERTScore needs both; bfloat16's score against "
+                        "float32 is the floor any numerical change reaches on these "
+                        "greedy annotations)")
     p.add_argument("--torch-ann-dtypes", default="float32",
                    help="comma list of torch dtypes that run the annotation measure")
     p.add_argument("--torch-ann-threads", default="2",

@@ -18,11 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from forecaster_job import TRAIN_BATCH  # noqa: E402
+from forecaster_report import target  # noqa: E402
 from hlo_stats import matmul_ms  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- perf:start -->", "<!-- perf:end -->"
-TARGETS = {"train_eager": 3.0, "train_compile": 1.5, "infer_eager": 3.0}
 
 
 def _met(value: float, target: float | None) -> str:
@@ -39,8 +39,9 @@ def comparison(r: dict) -> list[str]:
     lines = ["| dtype | threads | train samples/s JAX / eager / compile | x eager | x compile "
              "| inference s (10 x 128) JAX / eager / compile | x eager | x compile |",
              "|---|---|---|---|---|---|---|---|"]
-    for sides in raw.values():
+    for key, sides in raw.items():
         jx, tr = sides["jax"], sides["torch"]
+        threads = int(key.removeprefix("threads"))
         thr = f"JAX {jx.get('cores', '?')} core(s), torch {tr.get('threads', '?')}"
         for dtype, j in jx["dtypes"].items():
             t = tr["dtypes"].get(dtype, {})
@@ -50,10 +51,10 @@ def comparison(r: dict) -> list[str]:
                 return "-" if x is None else f"{x[key]:.{digits}f}"
 
             tx = [f"{j['train_samples_s'] / x['train_samples_s']:.2f} "
-                  f"{_met(j['train_samples_s'] / x['train_samples_s'], TARGETS.get(k))}"
+                  f"{_met(j['train_samples_s'] / x['train_samples_s'], target(k, threads))}"
                   if x else "-" for x, k in ((e, "train_eager"), (c, "train_compile"))]
             ix = [f"{x['infer_s'] / j['infer_s']:.2f} "
-                  f"{_met(x['infer_s'] / j['infer_s'], TARGETS.get(k))}"
+                  f"{_met(x['infer_s'] / j['infer_s'], target(k, threads))}"
                   if x else "-" for x, k in ((e, "infer_eager"), (c, "infer_compile"))]
             lines.append(
                 f"| {dtype} | {thr} | {j['train_samples_s']:.0f} / {fmt(e, 'train_samples_s', 0)}"

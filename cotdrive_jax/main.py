@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cotdrive_jax import cli_logging, config_loader, train
+from cotdrive_jax import cli_logging, config_loader, host_memory, train
 from cotdrive_jax.data import simulate, store
 from cotdrive_jax.data.prepare import prepare, summary
 from cotdrive_jax.data.show import save_window_png
@@ -276,6 +276,7 @@ def main(argv=None) -> None:
     argv = config_loader.dotted_flags(sys.argv[1:] if argv is None else argv)
     args = p.parse_args(config_loader.dotted_flags(argv, "--student-config", "--student-set"))
     cli_logging.setup()
+    host_memory.keep_freed_memory()  # before JAX's thread pool starts
     workdir = Path(args.workdir)
     t0 = time.perf_counter()
     scenes = simulate_stage(workdir, minutes=args.minutes, seed=args.seed, lanes=args.lanes)

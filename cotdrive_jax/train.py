@@ -70,7 +70,7 @@ import jax
 import optax
 from flax import nnx
 
-from cotdrive_jax import config_loader
+from cotdrive_jax import config_loader, host_memory
 from cotdrive_jax import evaluate as evaluate_lib
 from cotdrive_jax import sharding as sharding_lib
 from cotdrive_jax.config_loader import load_config, load_config_module
@@ -330,6 +330,7 @@ def main(argv=None) -> None:
 
     def run():
         quiet_libraries()
+        host_memory.keep_freed_memory()  # before JAX's thread pool starts
         several = False
         try:
             config = config_loader.load_config(args.config, args.set)

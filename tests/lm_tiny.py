@@ -8,7 +8,9 @@ it. Attention runs "eager" on the torch side, the reference implementation.
 
 from __future__ import annotations
 
+import atexit
 import functools
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -18,6 +20,7 @@ from flax import nnx
 VOCAB = 97
 FAMILIES = ("llama", "llama_tied", "qwen2", "gpt_neo", "phi")
 _ROOT = Path(tempfile.mkdtemp(prefix="cotdrive_lm_tiny_"))
+atexit.register(shutil.rmtree, _ROOT, ignore_errors=True)  # one folder per test process
 
 
 def hf_config(name: str):

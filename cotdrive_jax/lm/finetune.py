@@ -75,7 +75,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from cotdrive_jax import cli_logging, config_loader
+from cotdrive_jax import cli_logging, config_loader, host_memory
 from cotdrive_jax import sharding as sharding_lib
 from cotdrive_jax.config_loader import load_config  # noqa: F401 (finetune.load_config)
 from cotdrive_jax.dtypes import resolve_dtype
@@ -431,6 +431,7 @@ def main(argv=None) -> None:
         cli_logging.setup(force=True)
         for name in ("absl", "orbax", "jax"):
             logging.getLogger(name).setLevel(logging.WARNING)
+        host_memory.keep_freed_memory()  # before JAX's thread pool starts
         try:
             config = config_loader.load_config(args.config, args.set)
             config.lock()  # an override may set fields, not add them
