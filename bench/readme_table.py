@@ -39,9 +39,9 @@ def comparison(r: dict) -> list[str]:
     lines = ["| dtype | threads | train samples/s JAX / eager / compile | x eager | x compile "
              "| inference s (10 x 128) JAX / eager / compile | x eager | x compile |",
              "|---|---|---|---|---|---|---|---|"]
-    for key, sides in raw.items():
+    for setting, sides in raw.items():
         jx, tr = sides["jax"], sides["torch"]
-        threads = int(key.removeprefix("threads"))
+        threads = int(setting.removeprefix("threads"))
         thr = f"JAX {jx.get('cores', '?')} core(s), torch {tr.get('threads', '?')}"
         for dtype, j in jx["dtypes"].items():
             t = tr["dtypes"].get(dtype, {})

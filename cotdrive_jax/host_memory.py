@@ -5,8 +5,9 @@ forecaster's train step) with malloc and frees them at the end of the step. glib
 defaults hand any block over 32 MiB (the dynamic mmap threshold's ceiling) back to the
 kernel on free, and XLA's pool threads allocate from per-thread arenas whose heaps are
 at most 64 MiB, so larger blocks always came from fresh mmaps: every step page-faulted
-its temporaries in again (~58k minor faults per step, measured with
-bench/forecaster_profile.py; the step ran ~1.2x faster without them).
+its temporaries in again (~57,500 minor faults per step, measured with
+bench/forecaster_profile.py; without them the train step on the forecaster bench's
+batches went from 320-367 to 244-252 ms on a 2-core AMD EPYC).
 
 `keep_freed_memory()` is the same as starting the process with MALLOC_ARENA_MAX=1
 MALLOC_MMAP_THRESHOLD_=1073741824 MALLOC_TRIM_THRESHOLD_=1073741824: one arena (so the
@@ -20,7 +21,6 @@ no-op with a logged note.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
 import os
 
@@ -45,7 +45,7 @@ def keep_freed_memory() -> bool:
     elif not _is_glibc():
         log.info("malloc left at its defaults: the C library is not glibc")
     else:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL(None)  # the process's own symbols: the glibc it runs on
         settings = ((M_ARENA_MAX, 1), (M_MMAP_THRESHOLD, KEEP_BYTES),
                     (M_TRIM_THRESHOLD, KEEP_BYTES))
         ok = all(libc.mallopt(option, value) == 1 for option, value in settings)
