@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from cotdrive_jax.model import attention_kernel
+
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 F32 = jnp.float32
 
@@ -171,7 +173,13 @@ def masked_attention(q, k, v, key_mask, dtype):
     layer. Both transposes (p^T, dL^T: 9x9 blocks) are materialised instead, behind an
     optimization barrier so that XLA does not fold them back into the dots. Measured (one
     interaction layer, batch 64, fp32, one core, fwd+bwd): 57 -> 49 ms.
-    tests/test_attention_formulation.py keeps the autodiff formulation as the reference."""
+    tests/test_attention_formulation.py keeps the autodiff formulation as the reference.
+
+    At float32 on a CPU that can build it, attention_kernel (one C++ pass per row and head,
+    forward and backward) computes the same instead: this formulation still took ~15 ms
+    per interaction layer at batch 128 on one core for ~10 MFLOP of work."""
+    if attention_kernel.usable(q.shape, k.shape, dtype):
+        return attention_kernel.attention(q, k, v, key_mask)
     return _attention(q, k, v, key_mask, jnp.dtype(dtype))
 
 
@@ -226,7 +234,10 @@ def single_query_attention(q, k, v, key_mask, dtype):
     """masked_attention for one query per batch row: q (..., heads, dh), k/v (..., Nk,
     heads, dh), key_mask (..., Nk) -> (..., heads, dh). Broadcast products summed over dh
     and Nk (elementwise work of the size of k): a batched dot here would be thousands of
-    1 x dh x Nk products."""
+    1 x dh x Nk products. At float32, where it can run, attention_kernel computes it (as
+    one query per row)."""
+    if attention_kernel.usable(q.shape[:-2] + (1,) + q.shape[-2:], k.shape, dtype):
+        return attention_kernel.attention(q[..., None, :, :], k, v, key_mask)[..., 0, :, :]
     scale = 1.0 / math.sqrt(q.shape[-1])
     q, k, v = (x.astype(dtype).astype(F32) for x in (q, k, v))  # dtype's rounding, f32 sums
     logits = (q[..., None, :, :] * k).sum(-1) * scale  # (..., Nk, heads)
