@@ -13,9 +13,44 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+# The CPU features that change which kernels and dtypes run (docs/design.md section 9):
+# results from CPUs that differ in these are different CPU classes.
+CPU_FEATURES = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_description(cpuinfo: str | None = None) -> dict:
+    """{"cpu": model name, "cpu_features": the CPU_FEATURES this CPU reports} from
+    /proc/cpuinfo (empty where it cannot be read)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return {"cpu": platform.processor() or "?", "cpu_features": []}
+    model, flags = "?", set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model == "?":
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    return {"cpu": model, "cpu_features": [f for f in CPU_FEATURES if f in flags]}
+
+
+def cpu_class(m: dict) -> str:
+    """A result's CPU in words: model and the features that matter, or '?' (results
+    written before the CPU was recorded)."""
+    if "cpu" not in m:
+        return "CPU not recorded"
+    feats = set(m.get("cpu_features", []))
+    bf16 = ("native bf16" if feats & {"avx512_bf16", "amx_bf16"} else "no native bf16")
+    isa = "AVX-512" if "avx512f" in feats else ("AVX2, no AVX-512" if "avx2" in feats
+                                                else "no AVX2")
+    return f"{m['cpu']} ({isa}, {bf16}{', AMX' if 'amx_tile' in feats else ''})"
+
+
 def machine() -> dict:
     return {"platform": platform.platform(), "cpus": os.cpu_count(),
-            "python": platform.python_version()}
+            "python": platform.python_version(), **cpu_description()}
 
 
 def result(rows, **extra) -> dict:

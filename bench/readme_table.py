@@ -7,6 +7,9 @@ Rewrites only the text between `<!-- perf:start -->` and `<!-- perf:end -->` in 
 A result with side-by-side ratios (forecaster.json) gets a comparison table first (JAX vs
 PyTorch eager and torch.compile, per dtype and thread setting, with the targets); every
 result then gets its full table of rows (the forecaster's folded in a <details> block).
+Each result names its CPU class (model, AVX-512, native bf16); results of another CPU
+class, kept from an earlier run, live in a subfolder named after it
+(`bench/results/amd-epyc-avx2/`) and follow under their own heading.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import cpu_class  # noqa: E402
 from forecaster_job import TRAIN_BATCH  # noqa: E402
 from forecaster_report import target  # noqa: E402
 from hlo_stats import matmul_ms  # noqa: E402
@@ -143,15 +147,17 @@ def rows_table(r: dict) -> list[str]:
     return lines
 
 
-def table(folder: Path) -> str:
+def results(folder: Path) -> list[str]:
+    """The tables of every result in `folder` (not its subfolders)."""
     lines = []
     for path in sorted(folder.glob("*.json")):
         r = json.loads(path.read_text())
         if not any("value" in row for row in r.get("rows", [])):
             continue  # a report without measure rows (language_ablation.json: own docs)
         m = r.get("machine", {})
-        lines.append(f"`{path.name}` ({r.get('date', '?')}, {m.get('cpus', '?')} CPUs, "
-                     f"{m.get('platform', '?')}):\n")
+        name = path.name if folder.name == "results" else f"{folder.name}/{path.name}"
+        lines.append(f"`{name}` ({r.get('date', '?')}, {m.get('cpus', '?')} CPUs, "
+                     f"{cpu_class(m)}, {m.get('platform', '?')}):\n")
         summary = comparison(r) or student(r)
         lines += summary
         if summary:
@@ -160,6 +166,16 @@ def table(folder: Path) -> str:
         else:
             lines += rows_table(r)
         lines.append("")
+    return lines
+
+
+def table(folder: Path) -> str:
+    """`folder`'s results, then each subfolder's: the same benches run earlier on another
+    CPU class (a subfolder per class, named after it), kept so that both classes show."""
+    lines = results(folder)
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        if any(sub.glob("*.json")):
+            lines += [f"#### Another CPU class: `{sub.name}/`", ""] + results(sub)
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -10,6 +10,11 @@ converting to float32 and back, which is slower than float32 itself (the MiniLM 
 10.8 texts/s in bf16 vs 17.2 in float32 on a 2-core AMD EPYC with AVX2), and oneDNN has no
 bf16 LSTM at all there. So "auto" picks bf16 only where it is native.
 
+Native bf16 is not enough for every component: the forecaster (small matmuls, LSTM
+scans, a float32 attention kernel) and its exported PyTorch twin ran slower in bf16 than
+in float32 on a CPU with AVX512_BF16 and AMX too (CPU_FLOAT32: measured ratios), so on a
+CPU their "auto" is float32; on a GPU or TPU it stays bf16.
+
 The decision reads flags, never a timing, so it is the same on every run of one machine.
 Caps that make a CPU act as an older one count: `XLA_FLAGS=--xla_cpu_max_isa=AVX2` (XLA)
 and `ONEDNN_MAX_CPU_ISA=AVX2` (oneDNN, PyTorch's CPU kernels) below the bf16 level mean no
@@ -30,6 +35,17 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 CHOICES = ("auto", "float32", "bfloat16")
+
+# Components ("what") whose bf16 measured slower than their float32 on a CPU even with
+# native bf16: bench/forecaster.py, 2-core Xeon with AVX512_BF16 + AMX, 2026-12-18,
+# bf16 / float32 speed at 2 / 1 threads.
+CPU_FLOAT32 = {
+    "forecaster": "its bf16 runs slower than float32 on a CPU even with native bf16 "
+                  "(measured: training 0.84x / 0.79x, inference 0.68x / 0.81x at 2 / 1 threads)",
+    "export": "the PyTorch twin's bf16 runs slower than its float32 on a CPU even with "
+              "native bf16 (measured: training 0.82x / 0.91x, inference 0.79x / 0.85x at 2 / 1 "
+              "threads)",
+}
 # /proc/cpuinfo flags of CPUs with bf16 arithmetic (Cooper Lake / Zen 4 and later, AMX).
 NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 FLAGS_ENV = "COTDRIVE_CPU_FLAGS"
@@ -99,7 +115,10 @@ def resolve_dtype(dtype: str, *, what: str, backend: str | None = None,
         raise ValueError(f"{what}: dtype {dtype!r}: choose one of {CHOICES}")
     if dtype != "auto":
         return dtype
+    backend = _jax_backend() if backend is None else backend
     native, why = native_bf16(backend=backend, flags=flags)
+    if native and backend == "cpu" and what in CPU_FLOAT32:
+        native, why = False, f"{why}, but {CPU_FLOAT32[what]}"
     chosen = "bfloat16" if native else "float32"
     if announce:
         _announce(what, chosen, why)
