@@ -352,6 +352,10 @@ def llama_cpp_section(gguf: Path | None, ids, eos, args, work: Path) -> tuple[di
                          f"{e.returncode}; traceback above)")
             continue
         runs[n] = json.loads(out.read_text())
+    if any(r.get("amx_buffers_off") for r in runs.values()):
+        notes.append("llama.cpp: AMX weight buffers off (use_extra_bufts = False) on this AMX "
+                     "CPU: its AMX matmul segfaults here (ggml-org/llama.cpp#20824); the "
+                     "weights run from the CPU buffer with its AVX-512 kernels")
     return runs, notes
 
 

@@ -69,6 +69,12 @@ class LlamaCpp:
         llama_cpp.llama_backend_init()
         params = llama_cpp.llama_model_default_params()
         params.n_gpu_layers = 0
+        # On an AMX CPU a native build repacks the weights into AMX buffers, and its first
+        # matmul there segfaults (ggml_backend_amx_mul_mat, ggml-org/llama.cpp#20824; seen
+        # here with 0.3.38 and the Q4_1 GGUF): the weights stay in the CPU buffer there.
+        self.amx_off = b"AMX_INT8 = 1" in llama_cpp.llama_print_system_info()
+        if self.amx_off:
+            params.use_extra_bufts = False
         self.model = llama_cpp.llama_model_load_from_file(str(gguf).encode(), params)
         if not self.model:
             raise RuntimeError(f"llama.cpp could not load {gguf}")
@@ -213,6 +219,7 @@ def run_job(job: dict) -> dict:
                  "llama_cpp_python": llama_cpp.__version__,
                  "system_info": llama_cpp.llama_print_system_info().decode().strip(),
                  "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                 "amx_buffers_off": lc.amx_off,
                  "n_vocab": lc.n_vocab, "vocab_sha256": lc.vocab_sha256(),
                  "batched": "multi-sequence llama_decode (llama_batch_init, n_seq_max = "
                             "batch, one seq_id per row), greedy argmax in numpy",

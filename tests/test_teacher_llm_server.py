@@ -77,7 +77,8 @@ def llm_server(tmp_path_factory):
     gguf = _gguf()
     port = _free_port()
     log = tmp_path_factory.mktemp("server") / "llama_server.log"
-    cmd = [sys.executable, "-m", "llama_cpp.server", "--model", str(gguf),
+    # llama_cpp.server, with llama.cpp's AMX buffers off on AMX CPUs (a segfault there)
+    cmd = [sys.executable, str(REPO / "tests" / "llama_cpp_server.py"), "--model", str(gguf),
            "--model_alias", "smollm2", "--host", "127.0.0.1", "--port", str(port),
            "--n_ctx", "4096", "--n_threads", "2", "--n_batch", "512", "--verbose", "False"]
     with open(log, "wb") as sink:
