@@ -51,7 +51,6 @@ import importlib.util
 import inspect
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -62,7 +61,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import median_time, print_rows  # noqa: E402
+from common import machine, median_time, print_rows  # noqa: E402
 from lm_llama_cpp import worker_env  # noqa: E402
 
 from cotdrive_jax.data import simulate, store  # noqa: E402
@@ -729,9 +728,7 @@ def main(argv=None):
     result = {
         "benchmark": "lm_generate",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "load_average": os.getloadavg()},
+        "machine": {**machine(), "load_average": os.getloadavg()},
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
                  if k not in ("torch_worker", "bertscore_worker")},
         "model": model_name,
