@@ -12,8 +12,9 @@ bf16 LSTM at all there. So "auto" picks bf16 only where it is native.
 
 Native bf16 is not enough for every component: the forecaster (small matmuls, LSTM
 scans, a float32 attention kernel) and its exported PyTorch twin ran slower in bf16 than
-in float32 on a CPU with AVX512_BF16 and AMX too (CPU_FLOAT32: measured ratios), so on a
-CPU their "auto" is float32; on a GPU or TPU it stays bf16.
+in float32 on a CPU with AVX512_BF16 and AMX too (CPU_FLOAT32: measured ratios), and the
+BERTScore metric must not change with the CPU, so on a CPU their "auto" is float32; on a
+GPU or TPU it stays bf16.
 
 The decision reads flags, never a timing, so it is the same on every run of one machine.
 Caps that make a CPU act as an older one count: `XLA_FLAGS=--xla_cpu_max_isa=AVX2` (XLA)
@@ -36,10 +37,14 @@ log = logging.getLogger(__name__)
 
 CHOICES = ("auto", "float32", "bfloat16")
 
-# Components ("what") whose bf16 measured slower than their float32 on a CPU even with
-# native bf16: bench/forecaster.py, 2-core Xeon with AVX512_BF16 + AMX, 2026-12-18,
-# bf16 / float32 speed at 2 / 1 threads.
+# Components ("what") whose "auto" is float32 on every CPU, native bf16 included, and why:
+# the forecaster and its export measured slower in bf16 (bench/forecaster.py, 2-core Xeon
+# with AVX512_BF16 + AMX, 2026-12-18, bf16 / float32 speed at 2 / 1 threads); BERTScore is
+# a metric, whose value must not depend on the CPU class (in bf16 identical texts scored
+# 0.9994 there, not 1).
 CPU_FLOAT32 = {
+    "BERTScore model": "a metric must give the same score on every CPU (bf16 moved it by "
+                       "~6e-4 on a CPU with native bf16)",
     "forecaster": "its bf16 runs slower than float32 on a CPU even with native bf16 "
                   "(measured: training 0.84x / 0.79x, inference 0.68x / 0.81x at 2 / 1 threads)",
     "export": "the PyTorch twin's bf16 runs slower than its float32 on a CPU even with "

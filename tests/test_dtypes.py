@@ -28,10 +28,10 @@ def test_auto_on_the_cpu_follows_the_native_bf16_flags(flags, want):
                                 announce=False) == want
 
 
-def test_forecaster_and_export_auto_is_float32_on_every_cpu():
-    """Measured slower in bf16 than in float32 even with native bf16 (dtypes.CPU_FLOAT32);
-    on an accelerator they still take bf16."""
-    for what in ("forecaster", "export"):
+def test_forecaster_export_and_bertscore_auto_is_float32_on_every_cpu():
+    """Measured slower in bf16 than in float32 even with native bf16, or a metric
+    (dtypes.CPU_FLOAT32); on an accelerator they still take bf16."""
+    for what in ("forecaster", "export", "BERTScore model"):
         for flags in (AVX2_EPYC, SAPPHIRE_RAPIDS):
             assert dtypes.resolve_dtype("auto", what=what, backend="cpu", flags=flags,
                                         announce=False) == "float32"

@@ -57,8 +57,9 @@ def bertscore(*, candidates: Sequence[str], references: Sequence[str],
               progress: bool = False) -> dict:
     """Mean and per-pair BERTScore (precision, recall, F1; unrescaled, in [-1, 1]).
 
-    The model runs in PyTorch on the CPU; dtype "auto" runs its matmuls in bf16 (CPU
-    autocast) only where the CPU has native bf16 (cotdrive_jax.dtypes), else float32.
+    The model runs in PyTorch on the CPU; dtype "auto" is float32 on every CPU, so that the
+    score does not depend on the CPU class (cotdrive_jax.dtypes.CPU_FLOAT32); "bfloat16"
+    runs its matmuls under CPU autocast.
     `progress`: bert-score's own tqdm bars (embedding, then matching), per batch."""
     if len(candidates) != len(references):
         raise ValueError(f"{len(candidates)} candidates but {len(references)} references")
@@ -138,7 +139,7 @@ def main(argv=None) -> None:
     p.add_argument("--limit", type=int, default=None, help="score the first N pairs")
     p.add_argument("--out", type=Path, default=None, help="write the scores as JSON")
     p.add_argument("--dtype", default="auto", choices=DTYPE_CHOICES,
-                   help="model dtype (auto: bf16 where the CPU has native bf16)")
+                   help="model dtype (auto: float32 on every CPU, the same score everywhere)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
