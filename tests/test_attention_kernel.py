@@ -1,7 +1,8 @@
 """model/attention_kernel.py (small_attention.cc) against the XLA formulation it replaces
 at float32: outputs and gradients within 1e-5 on both of its paths (8 heads in lanes, any
 other head count), masks with rows whose keys are all padding, under vmap; and where
-layers.masked_attention takes it, where not, and how it is turned off."""
+layers.masked_attention takes it and where not (tests/test_native.py: how it is turned
+off, its build cache)."""
 
 from __future__ import annotations
 
@@ -104,19 +105,3 @@ def test_dispatch_float32_only_and_fitting_shapes(monkeypatch):
     out = layers.masked_attention(q, k, v, mask, F32)
     assert len(calls) == 2
     assert max_diff(out, xla(q, k, v, mask)) == 0.0
-
-
-def test_switch_and_missing_cpu_features_are_named(monkeypatch):
-    monkeypatch.setenv(attention_kernel.ENV_SWITCH, "0")
-    assert attention_kernel.KERNEL.load() == f"{attention_kernel.ENV_SWITCH}=0"
-    monkeypatch.delenv(attention_kernel.ENV_SWITCH)
-    monkeypatch.setenv("COTDRIVE_CPU_FLAGS", "sse2 avx")
-    assert attention_kernel.KERNEL.load() == "the CPU lacks avx2, fma"
-
-
-@needs_kernel
-def test_build_is_cached_by_source_hash(tmp_path):
-    lib = attention_kernel.KERNEL.build(tmp_path)
-    assert lib.exists() and lib.name.startswith("small_attention-")
-    assert attention_kernel.KERNEL.build(tmp_path) == lib
-    assert not list(tmp_path.glob("*.tmp"))

@@ -76,28 +76,6 @@ def test_xla_path_matches_and_is_taken_for_many_rows_and_odd_k(monkeypatch):
                                    atol=1e-5 * np.abs(reference(x, w)).max())
 
 
-def test_unavailable_reasons_are_named(monkeypatch):
-    monkeypatch.setenv(int8_kernel.ENV_SWITCH, "0")
-    assert int8_kernel._load.__wrapped__() == f"{int8_kernel.ENV_SWITCH}=0"
-    monkeypatch.delenv(int8_kernel.ENV_SWITCH)
-    monkeypatch.setenv("COTDRIVE_CPU_FLAGS", "sse2 avx")
-    assert int8_kernel._load.__wrapped__() == "the CPU lacks avx2, fma"
-    monkeypatch.delenv("COTDRIVE_CPU_FLAGS")
-    monkeypatch.setenv("PATH", "/nonexistent")
-    monkeypatch.delenv("CXX", raising=False)
-    with pytest.raises(int8_kernel.KernelUnavailable, match="no C\\+\\+ compiler"):
-        int8_kernel.compiler()
-
-
-def test_build_is_cached_by_source_hash_and_atomic(tmp_path):
-    if int8_kernel.unavailable_reason() is not None:
-        pytest.skip(f"int8 kernel: {int8_kernel.unavailable_reason()}")
-    lib = int8_kernel.build(tmp_path)
-    assert lib.exists() and lib.parent == tmp_path
-    assert int8_kernel.build(tmp_path) == lib  # cached, not rebuilt
-    assert not list(tmp_path.glob("*.tmp"))
-
-
 @pytest.mark.parametrize("name", ["llama_tied", "qwen2"])
 def test_int8_generation_stays_close_to_float(name):
     model, cfg = load_hf(tiny_hf(name))

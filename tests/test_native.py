@@ -1,0 +1,43 @@
+"""cotdrive_jax/native.py, for each of the project's C++ kernels (the int8 student matmul,
+the forecaster's attention): why a kernel cannot be used is named, and a build is cached
+by its source hash and written atomically."""
+
+from __future__ import annotations
+
+import pytest
+
+from cotdrive_jax import native
+from cotdrive_jax.lm import int8_kernel
+from cotdrive_jax.model import attention_kernel
+
+KERNELS = pytest.mark.parametrize("kernel", [int8_kernel.KERNEL, attention_kernel.KERNEL],
+                                  ids=["int8_matmul", "small_attention"])
+
+
+@KERNELS
+def test_unavailable_reasons_are_named(monkeypatch, kernel):
+    monkeypatch.setenv(kernel.switch, "0")
+    assert kernel.load() == f"{kernel.switch}=0"
+    monkeypatch.delenv(kernel.switch)
+    monkeypatch.setenv("COTDRIVE_CPU_FLAGS", "sse2 avx")
+    assert kernel.load() == "the CPU lacks avx2, fma"
+    monkeypatch.delenv("COTDRIVE_CPU_FLAGS")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    monkeypatch.delenv("CXX", raising=False)
+    with pytest.raises(native.KernelUnavailable, match="no C\\+\\+ compiler"):
+        native.compiler()
+
+
+@KERNELS
+def test_build_is_cached_by_source_hash_and_atomic(tmp_path, kernel):
+    if kernel.unavailable_reason() is not None:
+        pytest.skip(f"{kernel.what}: {kernel.unavailable_reason()}")
+    lib = kernel.build(tmp_path)
+    assert lib.exists() and lib.parent == tmp_path
+    assert lib.name.startswith(kernel.source.stem + "-")
+    assert kernel.build(tmp_path) == lib  # cached, not rebuilt
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_int8_module_keeps_its_cached_reason():
+    assert int8_kernel.unavailable_reason() == int8_kernel._load()
