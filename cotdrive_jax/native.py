@@ -60,10 +60,13 @@ def compiler() -> str:
 class NativeKernel:
     """One C++ source with its FFI handlers: `targets` maps each FFI target name to the
     symbol XLA_FFI_DEFINE_HANDLER_SYMBOL gave it; `switch` is the environment variable that
-    turns it off (0); `what` names it in log lines."""
+    turns it off (0); `what` names it in log lines and `fallback` says there what runs
+    instead."""
 
-    def __init__(self, source: Path, targets: dict[str, str], *, switch: str, what: str):
-        self.source, self.targets, self.switch, self.what = Path(source), targets, switch, what
+    def __init__(self, source: Path, targets: dict[str, str], *, switch: str, what: str,
+                 fallback: str = "XLA's path is taken"):
+        self.source, self.targets, self.switch = Path(source), targets, switch
+        self.what, self.fallback = what, fallback
 
     def build(self, out_dir: Path | None = None) -> Path:
         """The compiled library (built now unless a matching one is cached)."""
@@ -119,8 +122,8 @@ class NativeKernel:
     def _available(self) -> bool:
         reason = self._reason
         if reason:
-            log.warning("%s: the AVX2 kernel is not used (%s); XLA's path is taken",
-                        self.what, reason)
+            log.warning("%s: the AVX2 kernel is not used (%s); %s", self.what, reason,
+                        self.fallback)
         else:
             log.info("%s: AVX2 kernel loaded (%s)", self.what, ", ".join(self.targets))
         return reason is None

@@ -39,5 +39,14 @@ def test_build_is_cached_by_source_hash_and_atomic(tmp_path, kernel):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_int8_module_keeps_its_cached_reason():
-    assert int8_kernel.unavailable_reason() == int8_kernel._load()
+def test_unavailable_kernel_says_why_and_what_runs_instead(monkeypatch, caplog):
+    monkeypatch.setenv("COTDRIVE_TEST_KERNEL", "0")
+    kernel = native.NativeKernel(int8_kernel.SOURCE, {}, switch="COTDRIVE_TEST_KERNEL",
+                                 what="test kernel", fallback="the slow path runs")
+    with caplog.at_level("WARNING", logger="cotdrive_jax.native"):
+        assert kernel.available() is False
+    assert kernel.unavailable_reason() == "COTDRIVE_TEST_KERNEL=0"
+    assert "test kernel: the AVX2 kernel is not used (COTDRIVE_TEST_KERNEL=0); the slow path " \
+           "runs" in caplog.text
+    monkeypatch.delenv("COTDRIVE_TEST_KERNEL")
+    assert kernel.available() is False  # decided once per process

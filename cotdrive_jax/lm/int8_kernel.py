@@ -12,8 +12,6 @@ path, and the reason is logged once.
 
 from __future__ import annotations
 
-import functools
-import logging
 from pathlib import Path
 
 import jax
@@ -21,41 +19,17 @@ import jax.numpy as jnp
 
 from cotdrive_jax.native import FLAGS, KernelUnavailable, NativeKernel, compiler, kernel_dir
 
-log = logging.getLogger(__name__)
-
 SOURCE = Path(__file__).with_name("int8_matmul.cc")
 TARGET = "cotdrive_int8_matmul"
 SYMBOL = "CotdriveInt8Matmul"
 ENV_SWITCH = "COTDRIVE_INT8_KERNEL"
-KERNEL = NativeKernel(SOURCE, {TARGET: SYMBOL}, switch=ENV_SWITCH, what="int8 weights")
+KERNEL = NativeKernel(SOURCE, {TARGET: SYMBOL}, switch=ENV_SWITCH, what="int8 weights",
+                      fallback="int8 matmuls take XLA's path, which decodes slower than "
+                               "float32")
+# Built, loaded and registered once per process (NativeKernel caches the reason).
+build, available, unavailable_reason = KERNEL.build, KERNEL.available, KERNEL.unavailable_reason
 __all__ = ["FLAGS", "KERNEL", "KernelUnavailable", "available", "build", "call", "compiler",
            "kernel_dir", "unavailable_reason"]
-
-
-def build(out_dir: Path | None = None) -> Path:
-    """The compiled library (built now unless a matching one is cached)."""
-    return KERNEL.build(out_dir)
-
-
-def unavailable_reason() -> str | None:
-    """Why the kernel cannot be used here (None: it can)."""
-    return _load()
-
-
-@functools.cache
-def _load() -> str | None:
-    return KERNEL.load()
-
-
-@functools.cache
-def available() -> bool:
-    reason = _load()
-    if reason:
-        log.warning("int8 weights: the AVX2 kernel is not used (%s); int8 matmuls take "
-                    "XLA's path, which decodes slower than float32", reason)
-    else:
-        log.info("int8 weights: AVX2 kernel loaded (%s)", TARGET)
-    return reason is None
 
 
 def call(x: jax.Array, q: jax.Array, scale: jax.Array) -> jax.Array:
