@@ -147,15 +147,16 @@ def rows_table(r: dict) -> list[str]:
     return lines
 
 
-def results(folder: Path) -> list[str]:
-    """The tables of every result in `folder` (not its subfolders)."""
+def results(folder: Path, prefix: str = "") -> list[str]:
+    """The tables of every result in `folder` (not its subfolders), each named `prefix` +
+    its file name."""
     lines = []
     for path in sorted(folder.glob("*.json")):
         r = json.loads(path.read_text())
         if not any("value" in row for row in r.get("rows", [])):
             continue  # a report without measure rows (language_ablation.json: own docs)
         m = r.get("machine", {})
-        name = path.name if folder.name == "results" else f"{folder.name}/{path.name}"
+        name = prefix + path.name
         lines.append(f"`{name}` ({r.get('date', '?')}, {m.get('cpus', '?')} CPUs, "
                      f"{cpu_class(m)}, {m.get('platform', '?')}):\n")
         summary = comparison(r) or student(r)
@@ -175,7 +176,7 @@ def table(folder: Path) -> str:
     lines = results(folder)
     for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
         if any(sub.glob("*.json")):
-            lines += [f"#### Another CPU class: `{sub.name}/`", ""] + results(sub)
+            lines += [f"#### Another CPU class: `{sub.name}/`", ""] + results(sub, f"{sub.name}/")
     return "\n".join(lines).rstrip() + "\n"
 
 
